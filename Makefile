@@ -1,0 +1,45 @@
+# One-command setup: every target below depends on `setup`, which builds .venv once and
+# reinstalls only when pyproject.toml changes (the stamp file).
+SHELL := /bin/bash
+VENV := .venv
+STAMP := $(VENV)/.installed
+PY := $(VENV)/bin/python
+export OMP_NUM_THREADS ?= 1
+export MUJOCO_GL ?= egl
+
+# A Python 3.12: python3.12 on PATH, else pyenv's newest 3.12, else python3 if it is 3.12.
+PYTHON312 ?= $(shell \
+	command -v python3.12 2>/dev/null && exit 0; \
+	if command -v pyenv >/dev/null 2>&1; then \
+		v=$$(pyenv versions --bare 2>/dev/null | grep -E '^3\.12(\.[0-9]+)?$$' | sort -V | tail -1); \
+		[ -n "$$v" ] && echo "$$(pyenv root)/versions/$$v/bin/python" && exit 0; \
+	fi; \
+	python3 -c 'import sys; sys.exit(sys.version_info[:2] != (3, 12))' 2>/dev/null && command -v python3)
+
+.PHONY: setup test test-slow demo bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@if [ -z "$(PYTHON312)" ]; then echo "error: no Python 3.12 found (PATH or pyenv); lerobot 0.6.1 needs 3.12" >&2; exit 1; fi
+	@if [ ! -x $(PY) ] || ! $(PY) -c 'import sys; sys.exit(sys.version_info[:2] != (3, 12))'; then \
+		rm -rf $(VENV) && $(PYTHON312) -m venv $(VENV); fi
+	$(PY) -m pip install --quiet --upgrade "pip>=24"
+	$(PY) -m pip install --quiet -e '.[test]'
+	@touch $(STAMP)
+
+# pytest exits 5 when a selection collects no test: not a failure.
+test: setup
+	$(PY) -m pytest -q; rc=$$?; [ $$rc -eq 5 ] && rc=0; exit $$rc
+
+test-slow: setup
+	$(PY) -m pytest -q -m slow; rc=$$?; [ $$rc -eq 5 ] && rc=0; exit $$rc
+
+demo: setup
+	$(PY) scripts/demo_iqt.py --output_dir outputs/demo
+
+bench: setup
+	$(PY) scripts/bench_iqt.py
+
+clean:
+	rm -rf $(VENV) outputs .pytest_cache

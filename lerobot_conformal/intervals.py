@@ -1,0 +1,375 @@
+"""Prediction intervals around action chunks, calibrated by IQT (ALGORITHM.md sec. 2).
+
+Action dimensions are split into score groups, each with its own trackers, because a metre
+and a radian are not comparable:
+
+- "signed": per dimension two trackers at alpha/2, q_hi for s = a* - a_hat and q_lo for
+  s = a_hat - a*; interval [a_hat - q_lo, a_hat + q_hi] (asymmetric when the policy is biased).
+- "norm": one tracker for s = ||a*_g - a_hat_g||_2; region a ball of radius q around a_hat_g
+  (reported per dimension as its bounding box).
+
+Every horizon step h of a chunk has its own trackers. A label for control step t verifies the
+prediction made at step t - h for horizon h, so `ChunkIntervals` keeps the chunks predicted
+in the last H steps and one label updates every horizon it verifies (delayed feedback).
+
+Optional normalised scores: with a state-dependent spread sigma (same shape as the chunk),
+scores are s / sigma and the interval is a_hat +- q * sigma.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from lerobot_conformal.iqt import IntermittentQuantileTracker, check_finite
+
+SCORE_KINDS = ("signed", "norm")
+REDUCTIONS = ("mean", "max")
+
+
+@dataclass
+class ScoreGroup:
+    """A named group of action dimensions that share a score kind."""
+
+    name: str
+    dims: list[int]
+    kind: str = "signed"
+
+    def __post_init__(self) -> None:
+        if self.kind not in SCORE_KINDS:
+            raise ValueError(f"score group {self.name!r}: kind must be one of {SCORE_KINDS}, got {self.kind!r}")
+        if not self.dims:
+            raise ValueError(f"score group {self.name!r} has no dims")
+        self.dims = [int(d) for d in self.dims]
+
+
+def default_groups(action_dim: int) -> list[ScoreGroup]:
+    """Every action dimension its own signed pair."""
+    return [ScoreGroup(f"dim{d}", [d], "signed") for d in range(action_dim)]
+
+
+def validate_groups(groups: Sequence[ScoreGroup], action_dim: int) -> None:
+    names = [g.name for g in groups]
+    if len(set(names)) != len(names):
+        raise ValueError(f"score group names must be unique, got {names}")
+    seen: dict[int, str] = {}
+    for group in groups:
+        for d in group.dims:
+            if not 0 <= d < action_dim:
+                raise ValueError(f"score group {group.name!r}: dim {d} is outside 0..{action_dim - 1}")
+            if d in seen:
+                raise ValueError(f"action dim {d} is in both {seen[d]!r} and {group.name!r}")
+            seen[d] = group.name
+    missing = sorted(set(range(action_dim)) - set(seen))
+    if missing:
+        raise ValueError(f"action dims {missing} are in no score group; every dim needs one")
+
+
+@dataclass
+class UncertaintySpec:
+    """How u_t is read off the interval: which groups, which horizon steps, mean or max."""
+
+    groups: list[str] | None = None  # None: every group
+    horizon_steps: int = 5  # the first this many horizon steps of the chunk
+    reduce: str = "mean"
+
+    def __post_init__(self) -> None:
+        if self.reduce not in REDUCTIONS:
+            raise ValueError(f"uncertainty reduce must be one of {REDUCTIONS}, got {self.reduce!r}")
+        if self.horizon_steps < 1:
+            raise ValueError(f"uncertainty horizon_steps must be >= 1, got {self.horizon_steps}")
+
+
+@dataclass
+class ChunkInterval:
+    """The interval of one predicted chunk: per horizon step and action dim."""
+
+    prediction: np.ndarray  # (H, D)
+    lo: np.ndarray  # (H, D)
+    hi: np.ndarray  # (H, D)
+    radius: np.ndarray  # (H, n_norm_groups): ball radii of the norm groups
+    width: np.ndarray  # (H, n_groups): mean width per group (ball: its diameter)
+    group_names: list[str] = field(default_factory=list)
+
+
+class ChunkIntervals:
+    """IQT trackers for every (horizon step, score group) of an action chunk.
+
+    Args:
+        action_dim: D.
+        horizon: H, the number of tracked horizon steps (the chunk length).
+        groups: the score groups; default every dim its own signed pair.
+        alpha, lr, window, schedule, p_min, decay_eps: IQT settings (see iqt.py). Signed
+            trackers run at alpha/2 each side, norm trackers at alpha.
+    """
+
+    def __init__(
+        self,
+        action_dim: int,
+        horizon: int,
+        groups: Sequence[ScoreGroup] | None = None,
+        *,
+        alpha: float = 0.1,
+        lr: float = 0.05,
+        window: int | None = 100,
+        schedule: str = "constant",
+        p_min: float = 1e-3,
+        decay_eps: float = 0.01,
+    ) -> None:
+        if action_dim < 1 or horizon < 1:
+            raise ValueError(f"action_dim and horizon must be >= 1, got {action_dim}, {horizon}")
+        self.action_dim = int(action_dim)
+        self.horizon = int(horizon)
+        self.groups = list(groups) if groups is not None else default_groups(self.action_dim)
+        validate_groups(self.groups, self.action_dim)
+        self.alpha = float(alpha)
+        self.signed_dims = np.array([d for g in self.groups if g.kind == "signed" for d in g.dims], dtype=np.int64)
+        self.norm_groups = [g for g in self.groups if g.kind == "norm"]
+        # Membership matrix (D, n_norm): squared residuals @ membership = squared group norms.
+        self._membership = np.zeros((self.action_dim, len(self.norm_groups)))
+        self._norm_dim_group = np.full(self.action_dim, -1, dtype=np.int64)
+        for j, g in enumerate(self.norm_groups):
+            self._membership[g.dims, j] = 1.0
+            self._norm_dim_group[g.dims] = j
+        self._norm_dims = np.flatnonzero(self._norm_dim_group >= 0)
+        iqt_kwargs = dict(lr=lr, window=window, schedule=schedule, p_min=p_min, decay_eps=decay_eps)
+        # signed[..., 0] tracks s = a* - a_hat (q_hi), signed[..., 1] s = a_hat - a* (q_lo).
+        self.signed = IntermittentQuantileTracker(alpha / 2, shape=(self.horizon, len(self.signed_dims), 2), **iqt_kwargs)
+        self.norm = IntermittentQuantileTracker(alpha, shape=(self.horizon, len(self.norm_groups)), **iqt_kwargs)
+        self._group_slots = self._group_index()
+        self.clear_history()
+
+    def _group_index(self) -> list[tuple[str, np.ndarray | int]]:
+        """Per group, where its trackers live: signed column indices, or its norm column."""
+        slots: list[tuple[str, np.ndarray | int]] = []
+        position = {int(d): i for i, d in enumerate(self.signed_dims)}
+        for g in self.groups:
+            if g.kind == "signed":
+                slots.append(("signed", np.array([position[d] for d in g.dims])))
+            else:
+                slots.append(("norm", self.norm_groups.index(g)))
+        return slots
+
+    @property
+    def group_names(self) -> list[str]:
+        return [g.name for g in self.groups]
+
+    # ------------------------------------------------------------- warm start
+    def set_q0(self, signed: np.ndarray | float | None = None, norm: np.ndarray | float | None = None) -> None:
+        """Set the warm start: signed of shape (H, n_signed, 2) [hi, lo], norm (H, n_norm)."""
+        if signed is not None:
+            self.signed.set_q0(signed)
+        if norm is not None:
+            self.norm.set_q0(norm)
+
+    def calibrate(self, predictions: np.ndarray, targets: np.ndarray, valid: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Split-conformal warm start from held-out (prediction, target) chunk pairs.
+
+        predictions, targets: (N, H, D); valid: (N, H) bool (False where the target runs past
+        the episode end). Sets q0 to the (1 - alpha/2) quantile of each signed score and the
+        (1 - alpha) quantile of each norm score, per horizon step, with the finite-sample
+        correction ceil((n + 1)(1 - a)) / n. Returns the q0 arrays.
+        """
+        predictions = np.asarray(predictions, dtype=np.float64)
+        targets = np.asarray(targets, dtype=np.float64)
+        expected = (predictions.shape[0], self.horizon, self.action_dim)
+        if predictions.shape != expected or targets.shape != expected:
+            raise ValueError(f"calibration arrays have shapes {predictions.shape} and {targets.shape}, expected {expected}")
+        valid = np.ones(expected[:2], dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
+        check_finite("calibration predictions", predictions)
+        check_finite("calibration targets", targets)
+        residual = targets - predictions
+        signed_scores = np.stack([residual[..., self.signed_dims], -residual[..., self.signed_dims]], axis=-1)
+        norm_scores = np.sqrt((residual**2) @ self._membership)
+        q_signed = np.zeros(self.signed.shape)
+        q_norm = np.zeros(self.norm.shape)
+        for h in range(self.horizon):
+            rows = valid[:, h]
+            if rows.sum() == 0:
+                continue
+            q_signed[h] = conformal_quantile(signed_scores[rows, h], 1 - self.alpha / 2)
+            q_norm[h] = conformal_quantile(norm_scores[rows, h], 1 - self.alpha)
+        self.set_q0(signed=q_signed, norm=q_norm)
+        return {"signed": q_signed, "norm": q_norm}
+
+    # ---------------------------------------------------------------- intervals
+    def _check_chunk(self, name: str, chunk: np.ndarray) -> np.ndarray:
+        chunk = np.asarray(chunk, dtype=np.float64)
+        if chunk.ndim != 2 or chunk.shape[1] != self.action_dim or not 1 <= chunk.shape[0] <= self.horizon:
+            raise ValueError(f"{name} has shape {chunk.shape}, expected (h, {self.action_dim}) with 1 <= h <= {self.horizon}")
+        check_finite(name, chunk)
+        return chunk
+
+    def _check_sigma(self, sigma: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray | None:
+        if sigma is None:
+            return None
+        sigma = np.asarray(sigma, dtype=np.float64)
+        if sigma.shape != shape:
+            raise ValueError(f"sigma has shape {sigma.shape}, expected {shape} (the chunk's)")
+        check_finite("sigma", sigma)
+        if np.any(sigma <= 0):
+            raise ValueError("sigma must be positive everywhere")
+        return sigma
+
+    def interval(self, chunk: np.ndarray, sigma: np.ndarray | None = None, offset: int = 0) -> ChunkInterval:
+        """Interval of a chunk whose first row is horizon step `offset`."""
+        chunk = self._check_chunk("chunk", chunk)
+        n = chunk.shape[0]
+        if offset < 0 or offset + n > self.horizon:
+            raise ValueError(f"rows {offset}..{offset + n - 1} exceed the {self.horizon} tracked horizon steps")
+        sigma = self._check_sigma(sigma, chunk.shape)
+        scale = np.ones_like(chunk) if sigma is None else sigma
+        q_signed = self.signed._q.reshape(self.signed.shape)[offset : offset + n]
+        q_norm = self.norm._q.reshape(self.norm.shape)[offset : offset + n]
+        up = np.zeros_like(chunk)
+        down = np.zeros_like(chunk)
+        # Quantiles can go negative early on (q tracks down below 0 when every score is
+        # smaller); an interval never extends past the prediction the wrong way.
+        up[:, self.signed_dims] = q_signed[..., 0]
+        down[:, self.signed_dims] = q_signed[..., 1]
+        radius_unit = np.maximum(q_norm, 0.0)
+        if self._norm_dims.size:
+            ball = radius_unit[:, self._norm_dim_group[self._norm_dims]]
+            up[:, self._norm_dims] = ball
+            down[:, self._norm_dims] = ball
+        up = np.maximum(up * scale, 0.0) if sigma is not None else np.maximum(up, 0.0)
+        down = np.maximum(down * scale, 0.0) if sigma is not None else np.maximum(down, 0.0)
+        lo = chunk - down
+        hi = chunk + up
+        if self.norm_groups:
+            # A ball in sigma-scaled coordinates: report its radius with the group's mean sigma.
+            group_scale = (scale @ self._membership) / self._membership.sum(axis=0)
+            radius = radius_unit * group_scale
+        else:
+            radius = np.zeros((n, 0))
+        width = np.empty((n, len(self.groups)))
+        for j, (kind, where) in enumerate(self._group_slots):
+            if kind == "signed":
+                dims = self.signed_dims[where]
+                width[:, j] = (hi[:, dims] - lo[:, dims]).mean(axis=1)
+            else:
+                width[:, j] = 2.0 * radius[:, where]
+        return ChunkInterval(chunk, lo, hi, radius, width, self.group_names)
+
+    def contains(self, interval: ChunkInterval, row: int, label: np.ndarray) -> bool:
+        """Whether `label` lies in the interval's region at row `row` (box and balls)."""
+        label = np.asarray(label, dtype=np.float64)
+        pred = interval.prediction[row]
+        sd = self.signed_dims
+        ok = bool(np.all((label[sd] >= interval.lo[row, sd]) & (label[sd] <= interval.hi[row, sd])))
+        for j, g in enumerate(self.norm_groups):
+            ok &= bool(np.linalg.norm(label[g.dims] - pred[g.dims]) <= interval.radius[row, j] + 1e-12)
+        return ok
+
+    def uncertainty(self, interval: ChunkInterval, spec: UncertaintySpec) -> float:
+        """u_t: the chosen groups' widths over the first horizon steps, reduced by mean or max."""
+        names = spec.groups if spec.groups is not None else self.group_names
+        unknown = [n for n in names if n not in self.group_names]
+        if unknown:
+            raise ValueError(f"uncertainty groups {unknown} unknown; score groups are {self.group_names}")
+        cols = [self.group_names.index(n) for n in names]
+        widths = interval.width[: spec.horizon_steps, cols]
+        return float(widths.mean() if spec.reduce == "mean" else widths.max())
+
+    # --------------------------------------------------------- delayed feedback
+    def clear_history(self) -> None:
+        """Forget the recorded predictions (a new episode); the trackers keep their state."""
+        self._history_pred = np.zeros((self.horizon, self.horizon, self.action_dim))
+        self._history_sigma = np.ones((self.horizon, self.horizon, self.action_dim))
+        self._history_step = np.full(self.horizon, np.iinfo(np.int64).min // 2, dtype=np.int64)
+        self._history_rows = np.zeros(self.horizon, dtype=np.int64)  # rows each chunk predicted
+
+    def record(self, step: int, chunk: np.ndarray, sigma: np.ndarray | None = None) -> None:
+        """Remember the chunk predicted at control step `step` (row h is for step + h)."""
+        chunk = self._check_chunk("chunk", chunk)
+        sigma = self._check_sigma(sigma, chunk.shape)
+        slot = step % self.horizon
+        n = chunk.shape[0]
+        self._history_pred[slot] = 0.0
+        self._history_pred[slot, :n] = chunk
+        self._history_sigma[slot] = 1.0
+        if sigma is not None:
+            self._history_sigma[slot, :n] = sigma
+        self._history_step[slot] = step
+        self._history_rows[slot] = n
+
+    def pending(self, step: int) -> tuple[np.ndarray, np.ndarray]:
+        """(slots, horizons) of the recorded predictions that a label at `step` verifies."""
+        horizons = step - self._history_step
+        ok = (horizons >= 0) & (horizons < self._history_rows)
+        slots = np.flatnonzero(ok)
+        return slots, horizons[slots]
+
+    def observe(self, step: int, label: np.ndarray | None, p: float) -> dict[str, Any]:
+        """A step's feedback: `label` (the expert's action at `step`, or None if unlabelled)
+        and the probability p that it would be labelled. Updates, for every recorded chunk
+        that predicted this step, the trackers of the horizon it predicted it at.
+
+        Returns {"horizons": h's verified, "signed_err", "norm_err": errors at those h's}.
+        All checks happen before any state changes.
+        """
+        p_value = float(p)
+        if not 0.0 < p_value <= 1.0:
+            raise ValueError(f"p must be in (0, 1], got {p}")
+        slots, horizons = self.pending(step)
+        if label is not None:
+            label = np.asarray(label, dtype=np.float64)
+            if label.shape != (self.action_dim,):
+                raise ValueError(f"label has shape {label.shape}, expected ({self.action_dim},)")
+            check_finite("label", label)
+        signed_scores = np.full(self.signed.shape, np.nan)
+        norm_scores = np.full(self.norm.shape, np.nan)
+        signed_active = np.zeros(self.signed.shape, dtype=bool)
+        norm_active = np.zeros(self.norm.shape, dtype=bool)
+        signed_active[horizons] = True
+        norm_active[horizons] = True
+        if label is not None and slots.size:
+            preds = self._history_pred[slots, horizons]  # (m, D)
+            sig = self._history_sigma[slots, horizons]
+            residual = (label[None, :] - preds) / sig
+            rs = residual[:, self.signed_dims]
+            signed_scores[horizons, :, 0] = rs
+            signed_scores[horizons, :, 1] = -rs
+            norm_scores[horizons] = np.sqrt((residual**2) @ self._membership)
+        observed_signed = signed_active if label is not None else np.zeros_like(signed_active)
+        observed_norm = norm_active if label is not None else np.zeros_like(norm_active)
+        signed_err = self.signed.update(signed_scores, p_value, observed_signed, active=signed_active)
+        norm_err = self.norm.update(norm_scores, p_value, observed_norm, active=norm_active)
+        return {"horizons": horizons, "signed_err": signed_err[horizons], "norm_err": norm_err[horizons]}
+
+    # ----------------------------------------------------------- persistence
+    def state_dict(self) -> dict[str, np.ndarray]:
+        state = {f"signed.{k}": v for k, v in self.signed.state_dict().items()}
+        state.update({f"norm.{k}": v for k, v in self.norm.state_dict().items()})
+        return state
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        self.signed.load_state_dict({k[len("signed.") :]: v for k, v in state.items() if k.startswith("signed.")})
+        self.norm.load_state_dict({k[len("norm.") :]: v for k, v in state.items() if k.startswith("norm.")})
+
+    def reset(self) -> None:
+        """Back to the warm start, history cleared."""
+        self.signed.reset()
+        self.norm.reset()
+        self.clear_history()
+
+
+def conformal_quantile(scores: np.ndarray, level: float) -> np.ndarray:
+    """Split-conformal quantile along axis 0: the ceil((n+1) level)-th smallest score
+    (the max when that rank exceeds n)."""
+    scores = np.asarray(scores, dtype=np.float64)
+    n = scores.shape[0]
+    rank = min(int(np.ceil((n + 1) * level)), n)
+    return np.sort(scores, axis=0)[rank - 1]
+
+
+__all__ = [
+    "ChunkInterval",
+    "ChunkIntervals",
+    "ScoreGroup",
+    "UncertaintySpec",
+    "conformal_quantile",
+    "default_groups",
+]
