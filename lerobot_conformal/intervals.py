@@ -23,6 +23,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from lerobot_conformal._kernels import observe_chunk
 from lerobot_conformal.iqt import IntermittentQuantileTracker, check_finite
 
 SCORE_KINDS = ("signed", "norm")
@@ -138,19 +139,27 @@ class ChunkIntervals:
         # signed[..., 0] tracks s = a* - a_hat (q_hi), signed[..., 1] s = a_hat - a* (q_lo).
         self.signed = IntermittentQuantileTracker(alpha / 2, shape=(self.horizon, len(self.signed_dims), 2), **iqt_kwargs)
         self.norm = IntermittentQuantileTracker(alpha, shape=(self.horizon, len(self.norm_groups)), **iqt_kwargs)
-        self._group_slots = self._group_index()
+        self._width_signed, self._width_norm = self._width_matrices()
+        self._no_label = np.zeros(self.action_dim)
+        # Score and mask buffers the chunk kernel reuses (flat, the trackers' layout).
+        self._signed_scores = np.zeros(self.signed.size)
+        self._norm_scores = np.zeros(self.norm.size)
+        self._signed_active = np.zeros(self.signed.size, dtype=bool)
+        self._norm_active = np.zeros(self.norm.size, dtype=bool)
         self.clear_history()
 
-    def _group_index(self) -> list[tuple[str, np.ndarray | int]]:
-        """Per group, where its trackers live: signed column indices, or its norm column."""
-        slots: list[tuple[str, np.ndarray | int]] = []
-        position = {int(d): i for i, d in enumerate(self.signed_dims)}
-        for g in self.groups:
+    def _width_matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        """Matrices turning per-dim widths (H, D) and ball radii (H, n_norm) into per-group
+        widths (H, n_groups) with one product each: a signed group's mean width over its
+        dims, a norm group's diameter."""
+        signed = np.zeros((self.action_dim, len(self.groups)))
+        norm = np.zeros((len(self.norm_groups), len(self.groups)))
+        for j, g in enumerate(self.groups):
             if g.kind == "signed":
-                slots.append(("signed", np.array([position[d] for d in g.dims])))
+                signed[g.dims, j] = 1.0 / len(g.dims)
             else:
-                slots.append(("norm", self.norm_groups.index(g)))
-        return slots
+                norm[self.norm_groups.index(g), j] = 2.0
+        return signed, norm
 
     @property
     def group_names(self) -> list[str]:
@@ -244,13 +253,7 @@ class ChunkIntervals:
             radius = radius_unit * group_scale
         else:
             radius = np.zeros((n, 0))
-        width = np.empty((n, len(self.groups)))
-        for j, (kind, where) in enumerate(self._group_slots):
-            if kind == "signed":
-                dims = self.signed_dims[where]
-                width[:, j] = (hi[:, dims] - lo[:, dims]).mean(axis=1)
-            else:
-                width[:, j] = 2.0 * radius[:, where]
+        width = (hi - lo) @ self._width_signed + radius @ self._width_norm
         return ChunkInterval(chunk, lo, hi, radius, width, self.group_names)
 
     def contains(self, interval: ChunkInterval, row: int, label: np.ndarray) -> bool:
@@ -314,30 +317,28 @@ class ChunkIntervals:
         if not 0.0 < p_value <= 1.0:
             raise ValueError(f"p must be in (0, 1], got {p}")
         slots, horizons = self.pending(step)
-        if label is not None:
+        has_label = label is not None
+        if has_label:
             label = np.asarray(label, dtype=np.float64)
             if label.shape != (self.action_dim,):
                 raise ValueError(f"label has shape {label.shape}, expected ({self.action_dim},)")
             check_finite("label", label)
-        signed_scores = np.full(self.signed.shape, np.nan)
-        norm_scores = np.full(self.norm.shape, np.nan)
-        signed_active = np.zeros(self.signed.shape, dtype=bool)
-        norm_active = np.zeros(self.norm.shape, dtype=bool)
-        signed_active[horizons] = True
-        norm_active[horizons] = True
-        if label is not None and slots.size:
-            preds = self._history_pred[slots, horizons]  # (m, D)
-            sig = self._history_sigma[slots, horizons]
-            residual = (label[None, :] - preds) / sig
-            rs = residual[:, self.signed_dims]
-            signed_scores[horizons, :, 0] = rs
-            signed_scores[horizons, :, 1] = -rs
-            norm_scores[horizons] = np.sqrt((residual**2) @ self._membership)
-        observed_signed = signed_active if label is not None else np.zeros_like(signed_active)
-        observed_norm = norm_active if label is not None else np.zeros_like(norm_active)
-        signed_err = self.signed.update(signed_scores, p_value, observed_signed, active=signed_active)
-        norm_err = self.norm.update(norm_scores, p_value, observed_norm, active=norm_active)
-        return {"horizons": horizons, "signed_err": signed_err[horizons], "norm_err": norm_err[horizons]}
+        else:
+            label = self._no_label
+        signed, norm = self.signed, self.norm
+        signed_err = np.empty(signed.size, dtype=bool)
+        norm_err = np.empty(norm.size, dtype=bool)
+        observe_chunk(
+            signed._fstate, signed._istate, signed._window_buffer, signed._params,
+            norm._fstate, norm._istate, norm._window_buffer, norm._params,
+            self._history_pred, self._history_sigma, slots, horizons, label, has_label,
+            self.signed_dims, self._norm_dim_group, np.array([max(p_value, signed.p_min)]),
+            self._signed_scores, self._signed_active, signed_err,
+            self._norm_scores, self._norm_active, norm_err,
+        )  # fmt: skip
+        signed_err = signed_err.reshape(signed.shape)[horizons]
+        norm_err = norm_err.reshape(norm.shape)[horizons]
+        return {"horizons": horizons, "signed_err": signed_err, "norm_err": norm_err}
 
     # ----------------------------------------------------------- persistence
     def state_dict(self) -> dict[str, np.ndarray]:

@@ -12,10 +12,8 @@ Dividing by p_t makes the expected update equal to the full-feedback one, so lon
 miscoverage stays at alpha over *all* steps, even when labels are rare or arrive more often
 when the score is large (a robot asking for help when unsure).
 
-The per-step update is one compiled loop (numba): on these machines a numpy ufunc call costs
-1.5-4 microseconds whatever the array size, and an update written as ~20 numpy calls took
-~80 us for 100 x 14 trackers against a 30 us goal; torch's per-op overhead is larger still.
-Input checks stay in Python. `scripts/bench_iqt.py` measures it.
+The per-step update is one compiled loop (numba, in _kernels.py, which says why); input
+checks stay here in Python.
 """
 
 from __future__ import annotations
@@ -23,73 +21,11 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from numba import njit
+
+from lerobot_conformal._kernels import _ERRORS, _LABELS, _Q, _SLOT, _STEPS, _WEIGHTED_ERRORS, _WINDOW_MAX, iqt_step
 
 SCHEDULES = ("constant", "decaying")
 _NONE = np.zeros(0, dtype=np.bool_)  # "no mask" for the compiled step
-
-
-# Rows of the state matrices the compiled step works on (few arguments: numba's dispatch
-# cost grows with each one).
-_Q, _WEIGHTED_ERRORS, _WINDOW_MAX = 0, 1, 2  # float state rows
-_LABELS, _STEPS, _ERRORS = 0, 1, 2  # integer state rows
-
-
-@njit(cache=True, nogil=True)
-def _iqt_step(fstate, istate, window_buffer, scores, observed, active, p, params, err_out):
-    """One IQT step over flat tracker arrays, in place (see IntermittentQuantileTracker.update).
-
-    Returns False, before changing anything, if an observed score is not finite.
-    observed/active have size n, or size 0 meaning "all". p has size 1 or n (already clamped).
-    params = (alpha, lr, use_window, decay_power). window_buffer is (n, k), tracker-major so a
-    rescan reads contiguous memory; a tracker's m-th label goes to slot (m - 1) % k.
-    """
-    n = scores.shape[0]
-    all_observed = observed.shape[0] == 0
-    all_active = active.shape[0] == 0
-    for i in range(n):
-        if (all_observed or observed[i]) and not np.isfinite(scores[i]):
-            return False
-    alpha, lr, use_window, decay_power = params[0], params[1], params[2] != 0.0, params[3]
-    k = window_buffer.shape[1]
-    q = fstate[_Q]
-    window_max = fstate[_WINDOW_MAX]
-    for i in range(n):
-        if all_active or active[i]:
-            istate[_STEPS, i] += 1
-        if not (all_observed or observed[i]):
-            err_out[i] = False
-            continue
-        s = scores[i]
-        err = s > q[i]
-        istate[_LABELS, i] += 1
-        m = istate[_LABELS, i]
-        if use_window:
-            magnitude = abs(s)
-            slot = (m - 1) % k
-            leaving = window_buffer[i, slot]
-            window_buffer[i, slot] = magnitude
-            if magnitude >= window_max[i]:
-                window_max[i] = magnitude
-            elif leaving >= window_max[i]:
-                # The max just left the window: rescan this tracker's k slots.
-                best = 0.0
-                for j in range(k):
-                    if window_buffer[i, j] > best:
-                        best = window_buffer[i, j]
-                window_max[i] = best
-            gamma = lr * window_max[i]
-        else:
-            gamma = lr
-        if decay_power != 0.0:
-            gamma *= m ** (-decay_power)
-        weight = 1.0 / (p[0] if p.shape[0] == 1 else p[i])
-        q[i] += gamma * weight * ((1.0 if err else 0.0) - alpha)
-        if err:
-            istate[_ERRORS, i] += 1
-            fstate[_WEIGHTED_ERRORS, i] += weight
-        err_out[i] = err
-    return True
 
 
 def _describe_bad_entries(mask: np.ndarray, values: np.ndarray, limit: int = 5) -> str:
@@ -120,6 +56,12 @@ def as_exact_shape(name: str, value: Any, shape: tuple[int, ...], dtype=np.float
     if array.shape != shape:
         raise ValueError(f"{name} has shape {array.shape}, expected {shape} (the trackers' shape)")
     return array
+
+
+def _as_mask(name: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
+    if isinstance(value, np.ndarray) and value.dtype == np.bool_ and value.shape == shape and value.flags.c_contiguous:
+        return value  # the common case, without copies
+    return np.ascontiguousarray(as_exact_shape(name, value, shape, dtype=bool))
 
 
 class IntermittentQuantileTracker:
@@ -183,10 +125,11 @@ class IntermittentQuantileTracker:
         n = self.size
         self._fstate = np.zeros((3, n), dtype=np.float64)  # q, sum of err / p, window max
         self._fstate[_Q] = self._q0.reshape(n)
-        self._istate = np.zeros((3, n), dtype=np.int64)  # labels, steps, errors (labelled)
+        self._istate = np.zeros((4, n), dtype=np.int64)  # labels, steps, errors, window slot
         # Ring buffer of the last k |scores| per tracker (a 1-slot placeholder without a
         # window, so the compiled step has one signature).
-        self._window_buffer = np.zeros((n, self.window or 1), dtype=np.float64)
+        self._window_buffer = np.zeros((self.window or 1, n), dtype=np.float64)
+        self._scalar_p = np.ones(1)
         self._params = np.array(
             [self.alpha, self.lr, float(self.window is not None), 0.5 + self.decay_eps if self.schedule == "decaying" else 0.0]
         )
@@ -239,11 +182,15 @@ class IntermittentQuantileTracker:
                 horizon yet) is inactive. `observed` must lie within `active`.
         """
         shape = self.shape
-        scores_arr = np.ascontiguousarray(as_exact_shape("scores", scores, shape))
+        if isinstance(scores, np.ndarray) and scores.dtype == np.float64 and scores.shape == shape and scores.flags.c_contiguous:
+            scores_arr = scores  # the common case, without conversions
+        else:
+            scores_arr = np.ascontiguousarray(as_exact_shape("scores", scores, shape))
         if isinstance(p, (float, int)) and not isinstance(p, bool):
             if not 0.0 < p <= 1.0:  # also rejects NaN
                 raise ValueError(f"p must be in (0, 1], got {p}")
-            p_flat = np.array([max(float(p), self.p_min)])
+            p_flat = self._scalar_p  # reused one-element buffer: no allocation per step
+            p_flat[0] = max(float(p), self.p_min)
         else:
             p_arr = np.asarray(p, dtype=np.float64)
             if p_arr.ndim and p_arr.shape != shape:
@@ -253,18 +200,18 @@ class IntermittentQuantileTracker:
                 bad = _describe_bad_entries(~np.broadcast_to(p_ok, shape), np.broadcast_to(p_arr, shape))
                 raise ValueError(f"p must be in (0, 1], got {bad}")
             p_flat = np.maximum(p_arr, self.p_min).reshape(-1)
-        obs = None if observed is None else np.ascontiguousarray(as_exact_shape("observed", observed, shape, dtype=bool))
-        act = None if active is None else np.ascontiguousarray(as_exact_shape("active", active, shape, dtype=bool))
+        obs = None if observed is None else _as_mask("observed", observed, shape)
+        act = None if active is None else (obs if active is observed else _as_mask("active", active, shape))
         if act is not None:
             if obs is None:
                 obs = act
-            elif np.any(obs & ~act):
+            elif obs is not act and np.any(obs & ~act):
                 raise ValueError("observed must be a subset of active: a label for an inactive tracker")
         # From here on the state changes, in one compiled loop (which first checks that
         # every observed score is finite, and changes nothing if not).
         n = self.size
         err = np.empty(n, dtype=np.bool_)
-        ok = _iqt_step(
+        ok = iqt_step(
             self._fstate, self._istate, self._window_buffer, scores_arr.reshape(n),
             _NONE if obs is None else obs.reshape(n), _NONE if act is None else act.reshape(n),
             p_flat, self._params, err,
@@ -330,19 +277,20 @@ class IntermittentQuantileTracker:
         if self.window is not None:
             state["window_buffer"] = self._window_buffer.copy()
             state["window_max"] = self._window_max.copy()
+            state["window_slot"] = self._istate[_SLOT].copy()
         return state
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
         expected = {"q", "q0", "labels", "steps", "errors", "weighted_errors"}
         if self.window is not None:
-            expected |= {"window_buffer", "window_max"}
+            expected |= {"window_buffer", "window_max", "window_slot"}
         missing = expected - set(state)
         if missing:
             raise KeyError(f"IQT state is missing {sorted(missing)}")
         n = self.size
         shapes = {key: (n,) for key in expected}
         if self.window is not None:
-            shapes["window_buffer"] = (n, self.window)
+            shapes["window_buffer"] = (self.window, n)
         loaded = {}
         for key in expected:
             value = np.asarray(state[key])
@@ -358,6 +306,7 @@ class IntermittentQuantileTracker:
         if self.window is not None:
             self._window_buffer[:] = loaded["window_buffer"]
             self._fstate[_WINDOW_MAX] = loaded["window_max"]
+            self._istate[_SLOT] = loaded["window_slot"]
 
     def __repr__(self) -> str:
         return (

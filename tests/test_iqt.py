@@ -8,22 +8,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from lerobot_conformal.iqt import IntermittentQuantileTracker
+from lerobot_conformal.streams import score_stream
 
 T = 20_000
-
-
-def score_stream(kind: str, rng: np.random.Generator, n: int = T) -> np.ndarray:
-    """Score streams of ALGORITHM.md's kinds: stationary, sudden shift, slow drift, heavy tails."""
-    t = np.arange(n)
-    if kind == "iid":
-        return rng.exponential(1.0, n)
-    if kind == "step_change":
-        return rng.exponential(1.0, n) * np.where(t < n // 2, 1.0, 4.0)
-    if kind == "slow_drift":
-        return rng.exponential(1.0, n) * (1.0 + 3.0 * t / n) + np.sin(t / 500.0)
-    if kind == "heavy_tailed":
-        return np.abs(rng.standard_t(df=2, size=n))
-    raise ValueError(kind)
 
 
 def run_intermittent(scores, p, rng, alpha, weighted=True, lr=0.05, window=100):
@@ -79,7 +66,7 @@ def test_decaying_schedule_shrinks_the_step():
 @pytest.mark.parametrize("alpha", [0.05, 0.1, 0.2])
 def test_all_step_coverage_with_intermittent_labels(kind, p, alpha):
     rng = np.random.default_rng(zlib.crc32(f"{kind}-{p}-{alpha}".encode()))
-    scores = score_stream(kind, rng)
+    scores = score_stream(kind, T, rng)
     miss, tracker, labelled = run_intermittent(scores, p, rng, alpha)
     assert abs(miss.mean() - alpha) <= 0.01, (kind, p, alpha, miss.mean())
     # The tracker's own 1/p-weighted estimate of all-step miscoverage agrees as well.
