@@ -7,14 +7,14 @@ PY := $(VENV)/bin/python
 export OMP_NUM_THREADS ?= 1
 export MUJOCO_GL ?= egl
 
-# A Python 3.12: python3.12 on PATH, else pyenv's newest 3.12, else python3 if it is 3.12.
+# A Python 3.12 that really runs (a pyenv shim can exist and still refuse): python3.12 on
+# PATH, else pyenv's newest 3.12, else python3 if it is a 3.12.
 PYTHON312 ?= $(shell \
-	command -v python3.12 2>/dev/null && exit 0; \
-	if command -v pyenv >/dev/null 2>&1; then \
-		v=$$(pyenv versions --bare 2>/dev/null | grep -E '^3\.12(\.[0-9]+)?$$' | sort -V | tail -1); \
-		[ -n "$$v" ] && echo "$$(pyenv root)/versions/$$v/bin/python" && exit 0; \
-	fi; \
-	python3 -c 'import sys; sys.exit(sys.version_info[:2] != (3, 12))' 2>/dev/null && command -v python3)
+	for c in "$$(command -v python3.12)" \
+		$$(command -v pyenv >/dev/null 2>&1 && pyenv versions --bare 2>/dev/null | grep -E '^3\.12(\.[0-9]+)?$$' | sort -rV | sed "s|^|$$(pyenv root)/versions/|; s|$$|/bin/python|") \
+		"$$(command -v python3)"; do \
+		[ -n "$$c" ] && "$$c" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 12))' 2>/dev/null && echo "$$c" && break; \
+	done)
 
 .PHONY: setup test test-slow demo bench clean
 
