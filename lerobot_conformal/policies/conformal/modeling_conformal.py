@@ -1,0 +1,373 @@
+"""ConformalPolicy: any LeRobot policy, acting exactly as before, plus IQT intervals.
+
+The wrapper never changes what the base policy does: `select_action` and
+`predict_action_chunk` return the base's own tensors. It listens to the base's
+`predict_action_chunk` (which the base's own `select_action` calls when its queue runs dry),
+so it sees every chunk with no extra forward pass, converts it to real units with the same
+lerobot unnormalizer the postprocessor uses, and records it for delayed feedback.
+
+Intervals live in real units (expert actions come from the robot or the simulator in real
+units). The action statistics used for that are buffers of this module, saved with the
+weights; lerobot's make_policy passes the dataset's stats on fine-tuning and they replace
+the saved ones, as lerobot-train does for the processors.
+
+The IQT state is also kept in buffers (`iqt_state.*`), so it is saved in model.safetensors
+and survives save/load, lerobot-train checkpoints and the Hub.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from lerobot.configs.types import FeatureType
+from lerobot.policies.factory import get_policy_class
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.processor import TransitionKey, UnnormalizerProcessorStep, create_transition
+from lerobot.utils.constants import ACTION
+
+from lerobot_conformal.intervals import ChunkInterval, ChunkIntervals
+from lerobot_conformal.policies.conformal.configuration_conformal import BASE_EXTRAS, ConformalConfig, ConformalSettings
+
+logger = logging.getLogger(__name__)
+
+ACTION_STAT_KEYS = ("mean", "std", "min", "max", "q01", "q99", "q10", "q90")
+
+
+def action_stats_of(postprocessor) -> dict[str, dict[str, np.ndarray]] | None:
+    """The action statistics of a postprocessor's unnormalizer step, as {"action": {...}}."""
+    for step in getattr(postprocessor, "steps", []):
+        if isinstance(step, UnnormalizerProcessorStep) and step.stats and ACTION in step.stats:
+            return {ACTION: {k: np.asarray(v.cpu() if isinstance(v, Tensor) else v) for k, v in step.stats[ACTION].items()}}
+    return None
+
+
+def _buffer_name(key: str) -> str:
+    return key.replace(".", "__")
+
+
+class ConformalPolicy(PreTrainedPolicy):
+    """A base policy (`self.base`) with IQT prediction intervals around its action chunks."""
+
+    config_class = ConformalConfig
+    name = "conformal"
+
+    def __init__(self, config: ConformalConfig, dataset_stats: dict | None = None, **kwargs: Any) -> None:
+        super().__init__(config)
+        self.config = config
+        base_config = config.base
+        try:
+            base_cls = get_policy_class(config.base_type)
+        except ImportError as error:
+            extra = BASE_EXTRAS.get(config.base_type)
+            hint = f"; install it with `pip install 'lerobot[{extra}]'`" if extra else ""
+            raise ImportError(f"the base policy type {config.base_type!r} cannot be loaded{hint}: {error}") from error
+        base_kwargs = {k: v for k, v in kwargs.items() if k in ("dataset_meta",)}
+        self.base = base_cls(base_config, dataset_stats=dataset_stats, **base_kwargs)
+
+        action_feature = config.output_features[ACTION]
+        self.action_dim = int(action_feature.shape[0])
+        settings = config.conformal
+        self.intervals = ChunkIntervals(
+            self.action_dim,
+            config.tracked_horizon,
+            settings.score_groups or None,
+            alpha=settings.alpha,
+            lr=settings.lr,
+            window=settings.window,
+            schedule=settings.schedule,
+            p_min=settings.p_min,
+        )
+        if settings.q0:
+            self.intervals.set_q0(signed=settings.q0, norm=settings.q0)
+        # IQT state as buffers: saved in model.safetensors with the weights.
+        self.iqt_state = nn.Module()
+        for key, value in self.intervals.state_dict().items():
+            self.iqt_state.register_buffer(_buffer_name(key), torch.from_numpy(np.array(value)))
+        # Action statistics for real units (NaN until set; IDENTITY normalization needs none).
+        self.action_stats = nn.Module()
+        for key in ACTION_STAT_KEYS:
+            self.action_stats.register_buffer(key, torch.full((self.action_dim,), float("nan"), dtype=torch.float64))
+        if dataset_stats is not None:
+            self.set_action_stats(dataset_stats)
+        self._unnormalizer: UnnormalizerProcessorStep | None = None
+        self._recording_step: int | None = None  # set while a base call may predict a chunk
+        self._reset_episode_state()
+
+    # ------------------------------------------------------------ lerobot API
+    def get_optim_params(self) -> Any:
+        return self.base.get_optim_params()
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict | None]:
+        return self.base.forward(batch)
+
+    def reset(self) -> None:
+        """A new episode: the base's queues and our prediction history are cleared; the
+        trackers keep their state."""
+        self.base.reset()
+        self._reset_episode_state()
+
+    def _reset_episode_state(self) -> None:
+        self.intervals.clear_history()
+        self._step = 0  # index of the next control step
+        self._last_step: int | None = None  # the step select_action last returned an action for
+        self._observed_step: int | None = None
+        self._chunk: np.ndarray | None = None  # (B, rows, D) real units, the current chunk
+        self._chunk_step = 0  # the step its row 0 is for
+        self._cache: dict[str, Any] = {}
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
+        """Exactly the base's action. Afterwards `last_interval` / `last_uncertainty` describe
+        the current chunk from this step on."""
+        step = self._step
+        self._recording_step = step
+        try:
+            action = self._call_base(self.base.select_action, batch, **kwargs)
+        finally:
+            self._recording_step = None
+        self._last_step = step
+        self._step += 1
+        self._cache = {}
+        return action
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
+        """Exactly the base's chunk. Its interval is then `last_interval` (from row 0)."""
+        self._recording_step = self._step
+        try:
+            chunk = self._call_base(self.base.predict_action_chunk, batch, **kwargs)
+        finally:
+            self._recording_step = None
+        self._last_step = self._step
+        self._cache = {}
+        return chunk
+
+    def select_action_with_interval(self, batch: dict[str, Tensor], **kwargs: Any) -> tuple[Tensor, ChunkInterval]:
+        """The base's action and the interval of the current chunk from this step on."""
+        action = self.select_action(batch, **kwargs)
+        return action, self.current_interval()
+
+    def _call_base(self, method, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
+        """Call a base method with its predict_action_chunk listened to (no extra forward)."""
+        original = self.base.predict_action_chunk
+        if getattr(original, "_conformal_listener", False):
+            return method(batch, **kwargs)
+
+        def listener(*args: Any, **kw: Any) -> Tensor:
+            chunk = original(*args, **kw)
+            self._on_chunk(chunk)
+            return chunk
+
+        listener._conformal_listener = True  # type: ignore[attr-defined]
+        self.base.predict_action_chunk = listener  # instance attribute shadows the method
+        try:
+            if method == original:
+                return listener(batch, **kwargs)
+            return method(batch, **kwargs)
+        finally:
+            del self.base.predict_action_chunk
+
+    def _on_chunk(self, chunk: Tensor) -> None:
+        if self._recording_step is None:
+            return
+        real = self.to_real_units(chunk)  # (B, rows, D)
+        rows = min(real.shape[1], self.intervals.horizon)
+        self._chunk = real[:, :rows]
+        self._chunk_step = self._recording_step
+        if not np.isfinite(self._chunk).all():
+            raise ValueError("the base policy predicted non-finite actions; check its checkpoint and inputs")
+        self.intervals.record(self._chunk_step, self._chunk[0])
+
+    # --------------------------------------------------------------- units
+    def set_action_stats(self, dataset_stats: dict[str, dict[str, Any]]) -> None:
+        """Take the action statistics (the dataset's `stats["action"]`) used to turn the
+        model's normalised actions into real units: the ones the postprocessor uses."""
+        stats = dataset_stats.get(ACTION) if dataset_stats else None
+        if stats is None:
+            return
+        for key in ACTION_STAT_KEYS:
+            if key in stats:
+                value = torch.as_tensor(np.asarray(stats[key], dtype=np.float64)).reshape(-1)
+                if value.shape != (self.action_dim,):
+                    raise ValueError(f"action stat {key!r} has shape {tuple(value.shape)}, expected ({self.action_dim},)")
+                getattr(self.action_stats, key).copy_(value)
+        self._unnormalizer = None
+
+    def _action_unnormalizer(self) -> UnnormalizerProcessorStep:
+        if self._unnormalizer is None:
+            stats = {
+                key: getattr(self.action_stats, key).cpu().numpy()
+                for key in ACTION_STAT_KEYS
+                if torch.isfinite(getattr(self.action_stats, key)).all()
+            }
+            mode = self.config.normalization_mapping.get(FeatureType.ACTION.value) or self.config.normalization_mapping.get(
+                FeatureType.ACTION
+            )
+            if mode is not None and str(getattr(mode, "value", mode)) != "IDENTITY" and not stats:
+                raise ValueError(
+                    "the conformal policy has no action statistics to express intervals in real units: "
+                    "wrap it with lerobot-conformal-wrap, or call set_action_stats(dataset.meta.stats)"
+                )
+            self._unnormalizer = UnnormalizerProcessorStep(
+                features={ACTION: self.config.output_features[ACTION]},
+                norm_map=self.config.normalization_mapping,
+                stats={ACTION: stats} if stats else {},
+                dtype=torch.float64,
+            )
+        return self._unnormalizer
+
+    def to_real_units(self, actions: Tensor) -> np.ndarray:
+        """Normalised model actions (..., D) -> real units, as float64 numpy (B, rows, D)."""
+        actions = actions.detach().to("cpu", torch.float64)
+        if actions.ndim == 2:
+            actions = actions[:, None]
+        transition = create_transition(action=actions)
+        return self._action_unnormalizer()(transition)[TransitionKey.ACTION].numpy()
+
+    # ----------------------------------------------------------- intervals
+    @property
+    def _offset(self) -> int:
+        if self._last_step is None or self._chunk is None:
+            raise ValueError("no prediction yet: call select_action or predict_action_chunk first")
+        return self._last_step - self._chunk_step
+
+    def current_interval(self, batch_index: int = 0) -> ChunkInterval:
+        """The interval of the current chunk from the last step on (rows offset..)."""
+        key = ("interval", batch_index)
+        if key not in self._cache:
+            offset = self._offset
+            rows = self._chunk[batch_index, offset:]
+            if rows.shape[0] == 0:
+                raise ValueError("the current chunk has no tracked row for this step (beyond conformal.horizon)")
+            self._cache[key] = self.intervals.interval(rows, offset=offset)
+        return self._cache[key]
+
+    @property
+    def last_interval(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi), each (B, rows, D) in real units: the current chunk from the last step on."""
+        intervals = [self.current_interval(b) for b in range(self._chunk.shape[0])] if self._chunk is not None else []
+        if not intervals:
+            raise ValueError("no prediction yet: call select_action or predict_action_chunk first")
+        return np.stack([i.lo for i in intervals]), np.stack([i.hi for i in intervals])
+
+    @property
+    def last_uncertainty(self) -> np.ndarray:
+        """u_t per batch element (B,): widths of the configured groups over the first
+        `conformal.uncertainty.horizon_steps` rows from the last step on."""
+        if "uncertainty" not in self._cache:
+            offset = self._offset
+            spec = self.config.conformal.uncertainty
+            values = []
+            for b in range(self._chunk.shape[0]):
+                rows = self._chunk[b, offset : offset + spec.horizon_steps]
+                values.append(self.intervals.uncertainty(self.intervals.interval(rows, offset=offset), spec))
+            self._cache["uncertainty"] = np.array(values)
+        return self._cache["uncertainty"]
+
+    @property
+    def last_prediction(self) -> np.ndarray:
+        """The current chunk's prediction for the last step, real units (B, D)."""
+        return self._chunk[:, self._offset]
+
+    # ------------------------------------------------------------- feedback
+    def observe(self, expert_action: np.ndarray | Tensor | None, p: float) -> dict[str, Any]:
+        """Feedback for the step just executed: the expert's action in real units (or None
+        when the step was not labelled) and the probability p, fixed before the coin flip,
+        that it would be labelled. Updates every tracker the label verifies, including the
+        later horizons of chunks predicted at earlier steps.
+
+        Returns {"covered": whether the label lay in that step's interval (None without a
+        label), "horizons": the horizons updated}. Nothing changes when it raises.
+        """
+        if self._last_step is None or self._chunk is None:
+            raise ValueError("observe() before any prediction: call select_action first")
+        if self._chunk.shape[0] != 1:
+            raise ValueError(f"observe() takes one environment at a time; the last batch had {self._chunk.shape[0]}")
+        if self._observed_step == self._last_step:
+            raise ValueError(f"step {self._last_step} was already observed")
+        label = None
+        if expert_action is not None:
+            if isinstance(expert_action, Tensor):
+                expert_action = expert_action.detach().cpu().numpy()
+            label = np.asarray(expert_action, dtype=np.float64)
+            if label.shape == (1, self.action_dim):
+                label = label[0]
+        covered = None
+        if label is not None and label.shape == (self.action_dim,) and np.isfinite(label).all() and 0 < p <= 1:
+            covered = self.intervals.contains(self.current_interval(), 0, label)
+        result = self.intervals.observe(self._last_step, label, p)  # validates, then updates
+        self._observed_step = self._last_step
+        self._cache = {}
+        return {"covered": covered, "horizons": result["horizons"]}
+
+    # ----------------------------------------------------------- persistence
+    def _sync_buffers_from_trackers(self) -> None:
+        for key, value in self.intervals.state_dict().items():
+            getattr(self.iqt_state, _buffer_name(key)).copy_(torch.from_numpy(np.array(value)))
+
+    def _sync_trackers_from_buffers(self) -> None:
+        state = {key: getattr(self.iqt_state, _buffer_name(key)).cpu().numpy() for key in self.intervals.state_dict()}
+        self.intervals.load_state_dict(state)
+        self._unnormalizer = None
+
+    def _save_pretrained(self, save_directory, state_dict: dict[str, Tensor] | None = None) -> None:
+        self._sync_buffers_from_trackers()
+        if state_dict is not None:
+            state_dict = {**state_dict, **{f"iqt_state.{k}": v for k, v in self.iqt_state.state_dict().items()}}
+        super()._save_pretrained(save_directory, state_dict=state_dict)
+
+    def state_dict(self, *args: Any, **kwargs: Any) -> dict[str, Any]:
+        self._sync_buffers_from_trackers()
+        return super().state_dict(*args, **kwargs)
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        result = super().load_state_dict(state_dict, strict=strict, assign=assign)
+        self._sync_trackers_from_buffers()
+        return result
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *, config: ConformalConfig | None = None, **kwargs: Any):
+        policy = super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+        policy._sync_trackers_from_buffers()
+        if kwargs.get("dataset_stats") is not None:
+            # As lerobot-train does for the processors: the training dataset's stats win.
+            policy.set_action_stats(kwargs["dataset_stats"])
+        return policy
+
+    @classmethod
+    def from_base_checkpoint(cls, base_path, settings: ConformalSettings | None = None, device: str | None = None):
+        """Wrap a saved ACT/Diffusion/... checkpoint. Returns (policy, preprocessor,
+        postprocessor): the base's processors, whose action statistics the policy also uses
+        to express intervals in real units."""
+        from lerobot.configs import PreTrainedConfig
+        from lerobot.policies.factory import make_pre_post_processors
+
+        base_config = PreTrainedConfig.from_pretrained(base_path)
+        if base_config.type == "conformal":
+            raise ValueError(f"{base_path} is already a conformal policy")
+        if device is not None:
+            base_config.device = device
+        try:
+            base_cls = get_policy_class(base_config.type)
+        except ImportError as error:
+            extra = BASE_EXTRAS.get(base_config.type)
+            hint = f"; install it with `pip install 'lerobot[{extra}]'`" if extra else ""
+            raise ImportError(f"cannot load base policy type {base_config.type!r}{hint}: {error}") from error
+        base = base_cls.from_pretrained(base_path, config=base_config)
+        preprocessor, postprocessor = make_pre_post_processors(base_config, pretrained_path=str(base_path))
+        stats = action_stats_of(postprocessor)
+        config = ConformalConfig.from_base(base_config, base_path=str(base_path), conformal=settings or ConformalSettings())
+        return cls.wrap(base, config, dataset_stats=stats), preprocessor, postprocessor
+
+    @classmethod
+    def wrap(cls, base: PreTrainedPolicy, config: ConformalConfig, dataset_stats: dict | None = None) -> ConformalPolicy:
+        """Wrap an already-built (e.g. trained) base policy instance, keeping its weights."""
+        policy = cls(config, dataset_stats=dataset_stats)
+        policy.base.load_state_dict(base.state_dict())
+        policy.to(base.config.device or "cpu")
+        return policy

@@ -1,0 +1,87 @@
+"""Training and fine-tuning through lerobot's own trainer (`lerobot_train.train`).
+
+Used to train base policies on demos and to fine-tune a ConformalPolicy between deployment
+rounds. lerobot's trainer builds the dataset, processors, optimizer and scheduler from the
+policy's presets, and writes checkpoints in its layout:
+`<output_dir>/checkpoints/<step>/pretrained_model/`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import sys
+from pathlib import Path
+from typing import Iterator
+
+from lerobot.configs import PreTrainedConfig
+from lerobot.configs.default import DatasetConfig
+from lerobot.configs.train import TrainPipelineConfig
+
+logger = logging.getLogger(__name__)
+
+
+@contextlib.contextmanager
+def _clean_argv() -> Iterator[None]:
+    """lerobot's TrainPipelineConfig.validate() re-reads sys.argv for --policy.path and
+    --config_path; our own CLI flags must not leak into it."""
+    saved = sys.argv
+    sys.argv = [saved[0] if saved else "lerobot-train"]
+    try:
+        yield
+    finally:
+        sys.argv = saved
+
+
+def train_policy(
+    *,
+    dataset_repo_id: str,
+    dataset_root: str | Path,
+    output_dir: str | Path,
+    steps: int,
+    policy: PreTrainedConfig | None = None,
+    pretrained_path: str | Path | None = None,
+    batch_size: int = 8,
+    seed: int = 1000,
+    log_freq: int = 50,
+    episodes: list[int] | None = None,
+) -> Path:
+    """Train `policy` (a fresh config) or fine-tune the checkpoint at `pretrained_path` on a
+    local LeRobotDataset for `steps` steps; return the final `pretrained_model` directory.
+
+    Fine-tuning restarts the optimizer and scheduler from the policy's presets (lerobot's
+    behaviour). `output_dir` must not exist yet (lerobot refuses to overwrite a run).
+    """
+    if (policy is None) == (pretrained_path is None):
+        raise ValueError("give exactly one of `policy` (train from scratch) or `pretrained_path` (fine-tune)")
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    if pretrained_path is not None:
+        policy = PreTrainedConfig.from_pretrained(pretrained_path)
+        policy.pretrained_path = Path(pretrained_path)
+    policy.push_to_hub = False
+    output_dir = Path(output_dir)
+    cfg = TrainPipelineConfig(
+        dataset=DatasetConfig(repo_id=dataset_repo_id, root=str(dataset_root), episodes=episodes, video_backend="pyav"),
+        policy=policy,
+        output_dir=output_dir,
+        steps=steps,
+        batch_size=batch_size,
+        num_workers=0,
+        seed=seed,
+        log_freq=log_freq,
+        save_freq=steps,
+        save_checkpoint=True,
+        env_eval_freq=0,
+    )
+    from lerobot.scripts.lerobot_train import train
+
+    with _clean_argv():
+        train(cfg)
+    final = output_dir / "checkpoints" / "last" / "pretrained_model"
+    if not final.exists():
+        candidates = sorted((output_dir / "checkpoints").glob("*/pretrained_model"))
+        if not candidates:
+            raise RuntimeError(f"lerobot's trainer wrote no checkpoint under {output_dir}")
+        final = candidates[-1]
+    return final.resolve()
