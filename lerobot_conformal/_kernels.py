@@ -19,10 +19,11 @@ _LABELS, _STEPS, _ERRORS, _SLOT = 0, 1, 2, 3  # integer state rows
 
 
 @njit(cache=True, nogil=True)
-def iqt_step(fstate, istate, window_buffer, scores, observed, active, p, params, err_out):
+def iqt_step(fstate, istate, window_buffer, scores, observed, active, p, params, err_out, start, stop):
     """One IQT step over flat tracker arrays, in place (see IntermittentQuantileTracker.update).
 
     The one home of the update rule, also called from observe_chunk below.
+    Only trackers start..stop-1 take part (one horizon of a chunk is one contiguous range).
     Returns False, before changing anything, if an observed score is not finite.
     observed/active have size n, or size 0 meaning "all". p has size 1 or n (already clamped).
     params = (alpha, lr, use_window, decay_power). window_buffer is (k, n), slot-major: trackers
@@ -30,10 +31,9 @@ def iqt_step(fstate, istate, window_buffer, scores, observed, active, p, params,
     ~2x slower for 2800 trackers; the rescans it would speed up are rare); istate[_SLOT] is each tracker's next write slot (a wrapped
     counter: cheaper than a modulo per tracker). Row views are taken once, outside the loop.
     """
-    n = scores.shape[0]
     all_observed = observed.shape[0] == 0
     all_active = active.shape[0] == 0
-    for i in range(n):
+    for i in range(start, stop):
         if (all_observed or observed[i]) and not np.isfinite(scores[i]):
             return False
     alpha, lr, use_window, decay_power = params[0], params[1], params[2] != 0.0, params[3]
@@ -44,7 +44,7 @@ def iqt_step(fstate, istate, window_buffer, scores, observed, active, p, params,
     weighted_errors = fstate[_WEIGHTED_ERRORS]
     window_max = fstate[_WINDOW_MAX]
     labels, steps, errors, slots = istate[_LABELS], istate[_STEPS], istate[_ERRORS], istate[_SLOT]
-    for i in range(n):
+    for i in range(start, stop):
         if all_active or active[i]:
             steps[i] += 1
         if not (all_observed or observed[i]):
@@ -85,48 +85,100 @@ def iqt_step(fstate, istate, window_buffer, scores, observed, active, p, params,
 @njit(cache=True, nogil=True)
 def observe_chunk(
     signed_f, signed_i, signed_wb, signed_params, norm_f, norm_i, norm_wb, norm_params,
-    history_pred, history_sigma, slots, horizons, label, has_label, signed_dims, norm_group_of_dim,
-    p, signed_scores, signed_active, signed_err, norm_scores, norm_active, norm_err,
+    history_pred, history_sigma, history_step, history_rows, step, label, has_label,
+    signed_dims, norm_group_of_dim, p, signed_scores, signed_err, norm_scores, norm_err, verified,
 ):  # fmt: skip
     """Score one label against every recorded chunk that predicted its step, then run the
     IQT step on the trackers of the horizons they predicted it at, in one compiled call.
 
-    Signed trackers are flat (H, S, 2) [hi, lo], norm trackers flat (H, G); the score and
-    mask buffers are theirs, reused between calls.
+    The chunk recorded in history slot k at step history_step[k] predicted step `step` at
+    horizon step - history_step[k] (if below history_rows[k]). Signed trackers are flat
+    (H, S, 2) [hi, lo], norm trackers flat (H, G), so one horizon's trackers are one
+    contiguous range and only the verified ranges are touched (a queue-based policy verifies
+    one horizon per step). The verified (slot, horizon) pairs go to verified[:m]; returns m.
+    Without a label the verified trackers only count the step.
     """
     n_signed = signed_dims.shape[0]
-    n_groups = norm_group_of_dim.max() + 1 if norm_group_of_dim.shape[0] else 0
-    signed_active[:] = False
-    norm_active[:] = False
-    for r in range(slots.shape[0]):
-        slot, h = slots[r], horizons[r]
+    n_groups = norm_f.shape[1] // history_pred.shape[1]
+    every = np.zeros(0, dtype=np.bool_)  # "all" for iqt_step's masks
+    m = 0
+    for k in range(history_step.shape[0]):
+        h = step - history_step[k]
+        if 0 <= h < history_rows[k]:
+            verified[m, 0] = k
+            verified[m, 1] = h
+            m += 1
+    if has_label:
+        observed_signed, observed_norm = every, every
+    else:
+        observed_signed = np.zeros(signed_scores.shape[0], dtype=np.bool_)
+        observed_norm = np.zeros(norm_scores.shape[0], dtype=np.bool_)
+    n_horizons = history_pred.shape[1]
+    is_verified = np.zeros(n_horizons + 1, dtype=np.bool_)  # one past the end stops the last run
+    for r in range(m):
+        slot, h = verified[r, 0], verified[r, 1]
+        is_verified[h] = True
+        if not has_label:
+            continue
+        lo, glo = h * 2 * n_signed, h * n_groups
+        for j in range(n_signed):
+            d = signed_dims[j]
+            residual = (label[d] - history_pred[slot, h, d]) / history_sigma[slot, h, d]
+            signed_scores[lo + 2 * j] = residual
+            signed_scores[lo + 2 * j + 1] = -residual
+        for g in range(n_groups):
+            norm_scores[glo + g] = 0.0
+        for d in range(label.shape[0]):
+            g = norm_group_of_dim[d]
+            if g >= 0:
+                residual = (label[d] - history_pred[slot, h, d]) / history_sigma[slot, h, d]
+                norm_scores[glo + g] += residual * residual
+        for g in range(n_groups):
+            norm_scores[glo + g] = np.sqrt(norm_scores[glo + g])
+    # One IQT call per run of consecutive verified horizons (their trackers are contiguous):
+    # a policy predicting every step verifies horizons 0..m-1, a single run.
+    run_start = -1
+    for h in range(n_horizons + 1):
+        if is_verified[h] and run_start < 0:
+            run_start = h
+        elif not is_verified[h] and run_start >= 0:
+            lo, hi = run_start * 2 * n_signed, h * 2 * n_signed
+            glo, ghi = run_start * n_groups, h * n_groups
+            iqt_step(signed_f, signed_i, signed_wb, signed_scores, observed_signed, every, p, signed_params, signed_err, lo, hi)
+            iqt_step(norm_f, norm_i, norm_wb, norm_scores, observed_norm, every, p, norm_params, norm_err, glo, ghi)
+            run_start = -1
+    return m
+
+
+@njit(cache=True, nogil=True)
+def chunk_uncertainty(q_signed, q_norm, signed_group, norm_group, group_size, selected, start, stop, use_max):
+    """u_t from the quantiles of horizons start..stop-1: per group and horizon the interval
+    width (a signed group: mean over its dims of max(q_hi, 0) + max(q_lo, 0); a norm group:
+    the ball's diameter 2 max(q, 0)), then the mean or max over the selected groups.
+
+    q_signed is flat (H, S, 2), q_norm flat (H, G_norm); signed_group / norm_group give each
+    signed dim's / norm tracker's group index, group_size the dims per group.
+    """
+    n_signed = signed_group.shape[0]
+    n_norm = norm_group.shape[0]
+    n_groups = group_size.shape[0]
+    widths = np.zeros(n_groups)
+    total = 0.0
+    best = -np.inf
+    count = 0
+    for h in range(start, stop):
+        widths[:] = 0.0
         for j in range(n_signed):
             base = (h * n_signed + j) * 2
-            signed_active[base] = True
-            signed_active[base + 1] = True
-            if has_label:
-                d = signed_dims[j]
-                residual = (label[d] - history_pred[slot, h, d]) / history_sigma[slot, h, d]
-                signed_scores[base] = residual
-                signed_scores[base + 1] = -residual
+            widths[signed_group[j]] += max(q_signed[base], 0.0) + max(q_signed[base + 1], 0.0)
+        for j in range(n_norm):
+            widths[norm_group[j]] += 2.0 * max(q_norm[h * n_norm + j], 0.0)
         for g in range(n_groups):
-            norm_active[h * n_groups + g] = True
-            norm_scores[h * n_groups + g] = 0.0
-        if has_label:
-            for d in range(label.shape[0]):
-                g = norm_group_of_dim[d]
-                if g >= 0:
-                    residual = (label[d] - history_pred[slot, h, d]) / history_sigma[slot, h, d]
-                    norm_scores[h * n_groups + g] += residual * residual
-    if has_label:
-        for r in range(slots.shape[0]):
-            for g in range(n_groups):
-                i = horizons[r] * n_groups + g
-                norm_scores[i] = np.sqrt(norm_scores[i])
-        iqt_step(signed_f, signed_i, signed_wb, signed_scores, signed_active, signed_active, p, signed_params, signed_err)
-        iqt_step(norm_f, norm_i, norm_wb, norm_scores, norm_active, norm_active, p, norm_params, norm_err)
-    else:
-        none = np.zeros(signed_active.shape[0], dtype=np.bool_)
-        iqt_step(signed_f, signed_i, signed_wb, signed_scores, none, signed_active, p, signed_params, signed_err)
-        none = np.zeros(norm_active.shape[0], dtype=np.bool_)
-        iqt_step(norm_f, norm_i, norm_wb, norm_scores, none, norm_active, p, norm_params, norm_err)
+            if selected[g]:
+                w = widths[g] / group_size[g] if group_size[g] > 0 else widths[g]
+                total += w
+                best = max(best, w)
+                count += 1
+    if use_max:
+        return best
+    return total / count if count else 0.0

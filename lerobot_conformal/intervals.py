@@ -18,12 +18,13 @@ scores are s / sigma and the interval is a_hat +- q * sigma.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 import numpy as np
 
-from lerobot_conformal._kernels import observe_chunk
+from lerobot_conformal._kernels import chunk_uncertainty, observe_chunk
 from lerobot_conformal.iqt import IntermittentQuantileTracker, check_finite
 
 SCORE_KINDS = ("signed", "norm")
@@ -140,12 +141,19 @@ class ChunkIntervals:
         self.signed = IntermittentQuantileTracker(alpha / 2, shape=(self.horizon, len(self.signed_dims), 2), **iqt_kwargs)
         self.norm = IntermittentQuantileTracker(alpha, shape=(self.horizon, len(self.norm_groups)), **iqt_kwargs)
         self._width_signed, self._width_norm = self._width_matrices()
+        # For the compiled u_t: each signed dim's and norm tracker's group, dims per group
+        # (a norm group counts as one: its width is the diameter, not a mean over dims).
+        group_of_dim = {d: j for j, g in enumerate(self.groups) for d in g.dims}
+        self._signed_group = np.array([group_of_dim[int(d)] for d in self.signed_dims], dtype=np.int64)
+        self._norm_group = np.array([self.groups.index(g) for g in self.norm_groups], dtype=np.int64)
+        self._group_size = np.array([len(g.dims) if g.kind == "signed" else 1 for g in self.groups], dtype=np.float64)
+        self._selected_cache: dict = {}
         self._no_label = np.zeros(self.action_dim)
-        # Score and mask buffers the chunk kernel reuses (flat, the trackers' layout).
+        self._p_buffer = np.ones(1)
+        self._verified = np.zeros((self.horizon, 2), dtype=np.int64)  # (slot, horizon) pairs
+        # Score buffers the chunk kernel reuses (flat, the trackers' layout).
         self._signed_scores = np.zeros(self.signed.size)
         self._norm_scores = np.zeros(self.norm.size)
-        self._signed_active = np.zeros(self.signed.size, dtype=bool)
-        self._norm_active = np.zeros(self.norm.size, dtype=bool)
         self.clear_history()
 
     def _width_matrices(self) -> tuple[np.ndarray, np.ndarray]:
@@ -266,15 +274,37 @@ class ChunkIntervals:
             ok &= bool(np.linalg.norm(label[g.dims] - pred[g.dims]) <= interval.radius[row, j] + 1e-12)
         return ok
 
-    def uncertainty(self, interval: ChunkInterval, spec: UncertaintySpec) -> float:
-        """u_t: the chosen groups' widths over the first horizon steps, reduced by mean or max."""
+    def _uncertainty_columns(self, spec: UncertaintySpec) -> list[int]:
         names = spec.groups if spec.groups is not None else self.group_names
         unknown = [n for n in names if n not in self.group_names]
         if unknown:
             raise ValueError(f"uncertainty groups {unknown} unknown; score groups are {self.group_names}")
-        cols = [self.group_names.index(n) for n in names]
-        widths = interval.width[: spec.horizon_steps, cols]
+        return [self.group_names.index(n) for n in names]
+
+    def uncertainty(self, interval: ChunkInterval, spec: UncertaintySpec) -> float:
+        """u_t: the chosen groups' widths over the first horizon steps, reduced by mean or max."""
+        widths = interval.width[: spec.horizon_steps, self._uncertainty_columns(spec)]
         return float(widths.mean() if spec.reduce == "mean" else widths.max())
+
+    def uncertainty_at(self, offset: int, spec: UncertaintySpec) -> float:
+        """u_t straight from the quantiles, for horizons offset.. (no sigma: without normalised
+        scores the widths do not depend on the prediction). Same value as uncertainty() of
+        the interval, at a fraction of the cost: the ask gate reads it every step."""
+        stop = min(offset + spec.horizon_steps, self.horizon)
+        if not 0 <= offset < stop:
+            raise ValueError(f"horizon offset {offset} outside the {self.horizon} tracked steps")
+        key = (tuple(spec.groups) if spec.groups is not None else None)
+        selected = self._selected_cache.get(key)
+        if selected is None:
+            selected = np.zeros(len(self.groups), dtype=bool)
+            selected[self._uncertainty_columns(spec)] = True
+            self._selected_cache[key] = selected
+        return float(
+            chunk_uncertainty(
+                self.signed._q, self.norm._q, self._signed_group, self._norm_group, self._group_size,
+                selected, offset, stop, spec.reduce == "max",
+            )  # fmt: skip
+        )
 
     # --------------------------------------------------------- delayed feedback
     def clear_history(self) -> None:
@@ -298,47 +328,42 @@ class ChunkIntervals:
         self._history_step[slot] = step
         self._history_rows[slot] = n
 
-    def pending(self, step: int) -> tuple[np.ndarray, np.ndarray]:
-        """(slots, horizons) of the recorded predictions that a label at `step` verifies."""
-        horizons = step - self._history_step
-        ok = (horizons >= 0) & (horizons < self._history_rows)
-        slots = np.flatnonzero(ok)
-        return slots, horizons[slots]
-
     def observe(self, step: int, label: np.ndarray | None, p: float) -> dict[str, Any]:
         """A step's feedback: `label` (the expert's action at `step`, or None if unlabelled)
         and the probability p that it would be labelled. Updates, for every recorded chunk
         that predicted this step, the trackers of the horizon it predicted it at.
 
-        Returns {"horizons": h's verified, "signed_err", "norm_err": errors at those h's}.
-        All checks happen before any state changes.
+        Returns {"horizons": the h's verified, "signed_err": (H, S, 2), "norm_err": (H, G)},
+        the errors False outside those horizons. All checks happen before any change.
         """
         p_value = float(p)
         if not 0.0 < p_value <= 1.0:
             raise ValueError(f"p must be in (0, 1], got {p}")
-        slots, horizons = self.pending(step)
         has_label = label is not None
         if has_label:
             label = np.asarray(label, dtype=np.float64)
             if label.shape != (self.action_dim,):
                 raise ValueError(f"label has shape {label.shape}, expected ({self.action_dim},)")
-            check_finite("label", label)
+            if not math.isfinite(label.sum()):  # one reduction; names the entries if it fails
+                check_finite("label", label)
         else:
             label = self._no_label
         signed, norm = self.signed, self.norm
-        signed_err = np.empty(signed.size, dtype=bool)
-        norm_err = np.empty(norm.size, dtype=bool)
-        observe_chunk(
+        signed_err = np.zeros(signed.size, dtype=bool)
+        norm_err = np.zeros(norm.size, dtype=bool)
+        self._p_buffer[0] = max(p_value, signed.p_min)
+        m = observe_chunk(
             signed._fstate, signed._istate, signed._window_buffer, signed._params,
             norm._fstate, norm._istate, norm._window_buffer, norm._params,
-            self._history_pred, self._history_sigma, slots, horizons, label, has_label,
-            self.signed_dims, self._norm_dim_group, np.array([max(p_value, signed.p_min)]),
-            self._signed_scores, self._signed_active, signed_err,
-            self._norm_scores, self._norm_active, norm_err,
+            self._history_pred, self._history_sigma, self._history_step, self._history_rows, int(step),
+            label, has_label, self.signed_dims, self._norm_dim_group, self._p_buffer,
+            self._signed_scores, signed_err, self._norm_scores, norm_err, self._verified,
         )  # fmt: skip
-        signed_err = signed_err.reshape(signed.shape)[horizons]
-        norm_err = norm_err.reshape(norm.shape)[horizons]
-        return {"horizons": horizons, "signed_err": signed_err, "norm_err": norm_err}
+        return {
+            "horizons": self._verified[:m, 1].copy(),
+            "signed_err": signed_err.reshape(signed.shape),
+            "norm_err": norm_err.reshape(norm.shape),
+        }
 
     # ----------------------------------------------------------- persistence
     def state_dict(self) -> dict[str, np.ndarray]:

@@ -214,7 +214,7 @@ class IntermittentQuantileTracker:
         ok = iqt_step(
             self._fstate, self._istate, self._window_buffer, scores_arr.reshape(n),
             _NONE if obs is None else obs.reshape(n), _NONE if act is None else act.reshape(n),
-            p_flat, self._params, err,
+            p_flat, self._params, err, 0, n,
         )  # fmt: skip
         if not ok:
             check_finite("scores", scores_arr, where=obs)

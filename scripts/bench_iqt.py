@@ -25,7 +25,6 @@ from lerobot_conformal.streams import compare_on_stream, label_probabilities, pl
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs" / "benchmarks.md"
-MARK_START, MARK_END = "<!-- bench_iqt:start -->", "<!-- bench_iqt:end -->"
 
 
 def time_update_and_interval(shape: tuple[int, ...], calls: int, p: float = 0.5) -> float:
@@ -136,12 +135,13 @@ def main() -> None:
         print(f"wrote {DOCS} and {figure}")
 
 
-def write_section(path: Path, body: str) -> None:
-    """Replace this script's section of docs/benchmarks.md, keeping everything else."""
+def write_section(path: Path, body: str, name: str = "bench_iqt", title: str = "IQT core (`scripts/bench_iqt.py`)") -> None:
+    """Replace one script's section of docs/benchmarks.md (between its markers), keeping the rest."""
     text = path.read_text() if path.exists() else "# Benchmarks\n\nEvery figure here is printed by a script in `scripts/`; rerun it to check.\n"
-    section = f"{MARK_START}\n## IQT core (`scripts/bench_iqt.py`)\n\n{body}\n{MARK_END}"
-    if MARK_START in text:
-        text = re.sub(re.escape(MARK_START) + ".*?" + re.escape(MARK_END), lambda _: section, text, flags=re.S)
+    start, end = f"<!-- {name}:start -->", f"<!-- {name}:end -->"
+    section = f"{start}\n## {title}\n\n{body}\n{end}"
+    if start in text:
+        text = re.sub(re.escape(start) + ".*?" + re.escape(end), lambda _: section, text, flags=re.S)
     else:
         text = text.rstrip() + "\n\n" + section + "\n"
     path.write_text(text)

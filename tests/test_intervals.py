@@ -164,3 +164,14 @@ def test_state_dict_round_trip():
     chunk = rng.normal(size=(3, 4))
     np.testing.assert_array_equal(a.interval(chunk).lo, b.interval(chunk).lo)
     np.testing.assert_array_equal(a.interval(chunk).hi, b.interval(chunk).hi)
+
+
+def test_uncertainty_from_quantiles_equals_uncertainty_of_the_interval():
+    rng = np.random.default_rng(2)
+    ci = ChunkIntervals(4, 6, GROUPS)
+    ci.set_q0(signed=rng.uniform(-0.1, 1, ci.signed.shape), norm=rng.uniform(-0.1, 1, ci.norm.shape))
+    chunk = rng.normal(size=(6, 4))
+    for offset in range(6):
+        for spec in (UncertaintySpec(None, 3, "mean"), UncertaintySpec(["position"], 2, "max"), UncertaintySpec(["gripper"], 6)):
+            interval = ci.interval(chunk[offset:], offset=offset)
+            assert ci.uncertainty_at(offset, spec) == pytest.approx(ci.uncertainty(interval, spec))

@@ -6,4 +6,5 @@ stays light (its IQT core needs no lerobot), so registration lives here.
 """
 
 import lerobot_conformal  # noqa: F401
+import lerobot_conformal.envs.configuration_envs  # noqa: F401  (registers env type "conformal_reach")
 import lerobot_conformal.policies.conformal  # noqa: F401  (registers policy type "conformal")

@@ -18,6 +18,7 @@ and survives save/load, lerobot-train checkpoints and the Hub.
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -36,6 +37,20 @@ from lerobot_conformal.policies.conformal.configuration_conformal import BASE_EX
 logger = logging.getLogger(__name__)
 
 ACTION_STAT_KEYS = ("mean", "std", "min", "max", "q01", "q99", "q10", "q90")
+
+
+@dataclass
+class _EpisodeState:
+    """Per-episode bookkeeping, in a plain object: nn.Module's __setattr__ costs microseconds
+    per assignment, and these change every control step."""
+
+    step: int = 0  # index of the next control step
+    last_step: int | None = None  # the step select_action last returned an action for
+    observed_step: int | None = None
+    chunk: np.ndarray | None = None  # (B, rows, D) real units: the current chunk
+    chunk_step: int = 0  # the step its row 0 is for
+    recording_step: int | None = None  # set while a base call may predict a chunk
+    cache: dict = field(default_factory=dict)
 
 
 def action_stats_of(postprocessor) -> dict[str, dict[str, np.ndarray]] | None:
@@ -95,7 +110,7 @@ class ConformalPolicy(PreTrainedPolicy):
         if dataset_stats is not None:
             self.set_action_stats(dataset_stats)
         self._unnormalizer: UnnormalizerProcessorStep | None = None
-        self._recording_step: int | None = None  # set while a base call may predict a chunk
+        self._run = _EpisodeState()
         self._reset_episode_state()
 
     # ------------------------------------------------------------ lerobot API
@@ -113,38 +128,38 @@ class ConformalPolicy(PreTrainedPolicy):
 
     def _reset_episode_state(self) -> None:
         self.intervals.clear_history()
-        self._step = 0  # index of the next control step
-        self._last_step: int | None = None  # the step select_action last returned an action for
-        self._observed_step: int | None = None
-        self._chunk: np.ndarray | None = None  # (B, rows, D) real units, the current chunk
-        self._chunk_step = 0  # the step its row 0 is for
-        self._cache: dict[str, Any] = {}
+        run = self._run
+        run.step, run.last_step, run.observed_step = 0, None, None
+        run.chunk, run.chunk_step, run.recording_step = None, 0, None
+        run.cache = {}
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
         """Exactly the base's action. Afterwards `last_interval` / `last_uncertainty` describe
         the current chunk from this step on."""
-        step = self._step
-        self._recording_step = step
+        run = self._run
+        step = run.step
+        run.recording_step = step
         try:
             action = self._call_base(self.base.select_action, batch, **kwargs)
         finally:
-            self._recording_step = None
-        self._last_step = step
-        self._step += 1
-        self._cache = {}
+            run.recording_step = None
+        run.last_step = step
+        run.step = step + 1
+        run.cache = {}
         return action
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
         """Exactly the base's chunk. Its interval is then `last_interval` (from row 0)."""
-        self._recording_step = self._step
+        run = self._run
+        run.recording_step = run.step
         try:
-            chunk = self._call_base(self.base.predict_action_chunk, batch, **kwargs)
+            chunk = self._call_base(None, batch, **kwargs)
         finally:
-            self._recording_step = None
-        self._last_step = self._step
-        self._cache = {}
+            run.recording_step = None
+        run.last_step = run.step
+        run.cache = {}
         return chunk
 
     def select_action_with_interval(self, batch: dict[str, Tensor], **kwargs: Any) -> tuple[Tensor, ChunkInterval]:
@@ -153,35 +168,37 @@ class ConformalPolicy(PreTrainedPolicy):
         return action, self.current_interval()
 
     def _call_base(self, method, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
-        """Call a base method with its predict_action_chunk listened to (no extra forward)."""
+        """Call a base method (None: its predict_action_chunk) with its predict_action_chunk
+        listened to, so every chunk it predicts is seen with no extra forward pass."""
+        base_dict = self.base.__dict__
+        if "predict_action_chunk" in base_dict:  # already listening (a nested call)
+            return (method or base_dict["predict_action_chunk"])(batch, **kwargs)
         original = self.base.predict_action_chunk
-        if getattr(original, "_conformal_listener", False):
-            return method(batch, **kwargs)
 
         def listener(*args: Any, **kw: Any) -> Tensor:
             chunk = original(*args, **kw)
             self._on_chunk(chunk)
             return chunk
 
-        listener._conformal_listener = True  # type: ignore[attr-defined]
-        self.base.predict_action_chunk = listener  # instance attribute shadows the method
+        # An instance attribute shadows the method for this call only (set in __dict__
+        # directly: nn.Module's __setattr__ is slow and would not be needed).
+        base_dict["predict_action_chunk"] = listener
         try:
-            if method == original:
-                return listener(batch, **kwargs)
-            return method(batch, **kwargs)
+            return (method or listener)(batch, **kwargs)
         finally:
-            del self.base.predict_action_chunk
+            del base_dict["predict_action_chunk"]
 
     def _on_chunk(self, chunk: Tensor) -> None:
-        if self._recording_step is None:
+        run = self._run
+        if run.recording_step is None:
             return
         real = self.to_real_units(chunk)  # (B, rows, D)
         rows = min(real.shape[1], self.intervals.horizon)
-        self._chunk = real[:, :rows]
-        self._chunk_step = self._recording_step
-        if not np.isfinite(self._chunk).all():
+        if not np.isfinite(real[:, :rows]).all():
             raise ValueError("the base policy predicted non-finite actions; check its checkpoint and inputs")
-        self.intervals.record(self._chunk_step, self._chunk[0])
+        run.chunk = real[:, :rows]
+        run.chunk_step = run.recording_step
+        self.intervals.record(run.chunk_step, run.chunk[0])
 
     # --------------------------------------------------------------- units
     def set_action_stats(self, dataset_stats: dict[str, dict[str, Any]]) -> None:
@@ -232,25 +249,25 @@ class ConformalPolicy(PreTrainedPolicy):
     # ----------------------------------------------------------- intervals
     @property
     def _offset(self) -> int:
-        if self._last_step is None or self._chunk is None:
+        if self._run.last_step is None or self._run.chunk is None:
             raise ValueError("no prediction yet: call select_action or predict_action_chunk first")
-        return self._last_step - self._chunk_step
+        return self._run.last_step - self._run.chunk_step
 
     def current_interval(self, batch_index: int = 0) -> ChunkInterval:
         """The interval of the current chunk from the last step on (rows offset..)."""
         key = ("interval", batch_index)
-        if key not in self._cache:
+        if key not in self._run.cache:
             offset = self._offset
-            rows = self._chunk[batch_index, offset:]
+            rows = self._run.chunk[batch_index, offset:]
             if rows.shape[0] == 0:
                 raise ValueError("the current chunk has no tracked row for this step (beyond conformal.horizon)")
-            self._cache[key] = self.intervals.interval(rows, offset=offset)
-        return self._cache[key]
+            self._run.cache[key] = self.intervals.interval(rows, offset=offset)
+        return self._run.cache[key]
 
     @property
     def last_interval(self) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi), each (B, rows, D) in real units: the current chunk from the last step on."""
-        intervals = [self.current_interval(b) for b in range(self._chunk.shape[0])] if self._chunk is not None else []
+        intervals = [self.current_interval(b) for b in range(self._run.chunk.shape[0])] if self._run.chunk is not None else []
         if not intervals:
             raise ValueError("no prediction yet: call select_action or predict_action_chunk first")
         return np.stack([i.lo for i in intervals]), np.stack([i.hi for i in intervals])
@@ -259,20 +276,17 @@ class ConformalPolicy(PreTrainedPolicy):
     def last_uncertainty(self) -> np.ndarray:
         """u_t per batch element (B,): widths of the configured groups over the first
         `conformal.uncertainty.horizon_steps` rows from the last step on."""
-        if "uncertainty" not in self._cache:
-            offset = self._offset
-            spec = self.config.conformal.uncertainty
-            values = []
-            for b in range(self._chunk.shape[0]):
-                rows = self._chunk[b, offset : offset + spec.horizon_steps]
-                values.append(self.intervals.uncertainty(self.intervals.interval(rows, offset=offset), spec))
-            self._cache["uncertainty"] = np.array(values)
-        return self._cache["uncertainty"]
+        if "uncertainty" not in self._run.cache:
+            # Without normalised scores the width does not depend on the prediction, so one
+            # value from the quantiles serves every batch element.
+            value = self.intervals.uncertainty_at(self._offset, self.config.conformal.uncertainty)
+            self._run.cache["uncertainty"] = np.full(self._run.chunk.shape[0], value)
+        return self._run.cache["uncertainty"]
 
     @property
     def last_prediction(self) -> np.ndarray:
         """The current chunk's prediction for the last step, real units (B, D)."""
-        return self._chunk[:, self._offset]
+        return self._run.chunk[:, self._offset]
 
     # ------------------------------------------------------------- feedback
     def observe(self, expert_action: np.ndarray | Tensor | None, p: float) -> dict[str, Any]:
@@ -284,12 +298,12 @@ class ConformalPolicy(PreTrainedPolicy):
         Returns {"covered": whether the label lay in that step's interval (None without a
         label), "horizons": the horizons updated}. Nothing changes when it raises.
         """
-        if self._last_step is None or self._chunk is None:
+        if self._run.last_step is None or self._run.chunk is None:
             raise ValueError("observe() before any prediction: call select_action first")
-        if self._chunk.shape[0] != 1:
-            raise ValueError(f"observe() takes one environment at a time; the last batch had {self._chunk.shape[0]}")
-        if self._observed_step == self._last_step:
-            raise ValueError(f"step {self._last_step} was already observed")
+        if self._run.chunk.shape[0] != 1:
+            raise ValueError(f"observe() takes one environment at a time; the last batch had {self._run.chunk.shape[0]}")
+        if self._run.observed_step == self._run.last_step:
+            raise ValueError(f"step {self._run.last_step} was already observed")
         label = None
         if expert_action is not None:
             if isinstance(expert_action, Tensor):
@@ -297,12 +311,15 @@ class ConformalPolicy(PreTrainedPolicy):
             label = np.asarray(expert_action, dtype=np.float64)
             if label.shape == (1, self.action_dim):
                 label = label[0]
+        offset = self._offset
+        result = self.intervals.observe(self._run.last_step, label, p)  # validates, then updates
+        self._run.observed_step = self._run.last_step
+        self._run.cache = {}
         covered = None
-        if label is not None and label.shape == (self.action_dim,) and np.isfinite(label).all() and 0 < p <= 1:
-            covered = self.intervals.contains(self.current_interval(), 0, label)
-        result = self.intervals.observe(self._last_step, label, p)  # validates, then updates
-        self._observed_step = self._last_step
-        self._cache = {}
+        if label is not None:
+            # The executed step is horizon `offset` of the current chunk; its trackers erred
+            # exactly where the label fell outside that step's interval.
+            covered = not (result["signed_err"][offset].any() or result["norm_err"][offset].any())
         return {"covered": covered, "horizons": result["horizons"]}
 
     # ----------------------------------------------------------- persistence

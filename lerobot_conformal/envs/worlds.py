@@ -1,0 +1,139 @@
+"""The worlds our tools run in, behind one small interface.
+
+A `World` makes its gymnasium env (state only or with camera images), its scripted expert,
+resets episodes reproducibly, and names the LeRobotDataset features of its observations:
+
+- "conformal_reach": our MuJoCo task (reach.py), 10 Hz, 4-D action;
+- "panda_pick": lerobot's gym_hil PandaPickCube (Franka Panda, MuJoCo), 10 Hz, 4-D action
+  (gym_hil's end-effector wrapper: xyz steps and a gripper command), reset delay 0, and the
+  global np.random seeded per episode because gym_hil draws the cube position from it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import gymnasium as gym
+import numpy as np
+
+from lerobot_conformal.envs.experts import PICK_STRATEGIES, REACH_STRATEGIES, PickExpert, ReachExpert
+
+WORLD_NAMES = ("conformal_reach", "panda_pick")
+
+
+@dataclass
+class World:
+    name: str
+    task: str  # the dataset's task string
+    fps: int
+    max_steps: int
+    strategies: tuple[str, ...]
+    state_dim: int
+    env_state_dim: int
+    action_dim: int
+    robot_type: str
+    image_keys: tuple[str, ...]  # camera names when images are on
+    _make: Callable[[bool], gym.Env]
+    _expert: Callable[..., Any]
+    action_low: np.ndarray
+    action_high: np.ndarray
+
+    def make_env(self, images: bool = False) -> gym.Env:
+        return self._make(images)
+
+    def make_expert(self, strategy: str | None = None, **params):
+        strategy = strategy or self.strategies[0]
+        if strategy not in self.strategies:
+            raise ValueError(f"unknown {self.name} strategy {strategy!r}; valid strategies: {list(self.strategies)}")
+        return self._expert(strategy=strategy, **params)
+
+    def reset(self, env: gym.Env, seed: int, layout_offset: tuple[float, float] = (0.0, 0.0)):
+        """Reset for one episode, reproducibly from `seed`."""
+        if self.name == "panda_pick":
+            np.random.seed(seed)  # gym_hil samples the cube from the global RNG
+            if layout_offset != (0.0, 0.0):
+                raise ValueError("environment shifts (layout_offset) are only available in conformal_reach")
+            return env.reset(seed=seed)
+        return env.reset(seed=seed, options={"layout_offset": layout_offset})
+
+    def expert_observation(self, env: gym.Env, obs: dict[str, Any]) -> dict[str, np.ndarray]:
+        """What the scripted expert reads: the state observation, with privileged simulator
+        state where the image observation lacks it (gym_hil drops the cube position)."""
+        if "environment_state" in obs:
+            return obs
+        inner = env.unwrapped
+        return {**obs, "environment_state": np.asarray(inner._data.sensor("block_pos").data, dtype=np.float32)}
+
+    def state_observation(self, obs: dict[str, Any], env: gym.Env) -> tuple[np.ndarray, np.ndarray]:
+        """(observation.state, observation.environment_state) as float32 arrays."""
+        full = self.expert_observation(env, obs)
+        return np.asarray(full["agent_pos"], dtype=np.float32), np.asarray(full["environment_state"], dtype=np.float32)
+
+    def images(self, obs: dict[str, Any]) -> dict[str, np.ndarray]:
+        pixels = obs.get("pixels")
+        if pixels is None:
+            return {}
+        if isinstance(pixels, dict):
+            return {key: np.asarray(value) for key, value in pixels.items()}
+        return {self.image_keys[0]: np.asarray(pixels)}
+
+    @staticmethod
+    def success(info: dict[str, Any]) -> bool:
+        return bool(info.get("is_success", info.get("succeed", False)))
+
+    def dataset_features(self, images: bool, image_shape: tuple[int, int, int] | None = None) -> dict[str, dict]:
+        """LeRobotDataset features of this world's frames (lerobot's names and dtypes)."""
+        features = {
+            "observation.state": {"dtype": "float32", "shape": (self.state_dim,), "names": None},
+            "observation.environment_state": {"dtype": "float32", "shape": (self.env_state_dim,), "names": None},
+            "action": {"dtype": "float32", "shape": (self.action_dim,), "names": None},
+        }
+        if images:
+            for key in self.image_keys:
+                features[f"observation.images.{key}"] = {
+                    "dtype": "video",
+                    "shape": image_shape or (96, 96, 3),
+                    "names": ["height", "width", "channels"],
+                }
+        return features
+
+
+def _make_reach(images: bool) -> gym.Env:
+    import lerobot_conformal.envs  # noqa: F401  (registers the gym id)
+
+    return gym.make("lerobot_conformal/ConformalReach-v0", obs_type="pixels_agent_pos" if images else "state")
+
+
+def _make_pick(images: bool) -> gym.Env:
+    import gym_hil  # noqa: F401  (registers gym_hil/*)
+
+    return gym.make(
+        "gym_hil/PandaPickCube-v0",
+        reset_delay_seconds=0.0,
+        random_block_position=True,
+        image_obs=images,
+        render_mode="rgb_array",
+    )
+
+
+_WORLDS = {
+    "conformal_reach": dict(
+        task="Reach the green pose without touching the red pillar.",
+        fps=10, max_steps=100, strategies=REACH_STRATEGIES, state_dim=8, env_state_dim=8, action_dim=4,
+        robot_type="conformal_reach_effector", image_keys=("overview",), _make=_make_reach, _expert=ReachExpert,
+        action_low=np.full(4, -1.0), action_high=np.full(4, 1.0),
+    ),
+    "panda_pick": dict(
+        task="Pick up the cube.",
+        fps=10, max_steps=100, strategies=PICK_STRATEGIES, state_dim=18, env_state_dim=3, action_dim=4,
+        robot_type="panda", image_keys=("front", "wrist"), _make=_make_pick, _expert=PickExpert,
+        action_low=np.array([-1.0, -1.0, -1.0, 0.0]), action_high=np.array([1.0, 1.0, 1.0, 2.0]),
+    ),
+}  # fmt: skip
+
+
+def get_world(name: str) -> World:
+    if name not in _WORLDS:
+        raise ValueError(f"unknown world {name!r}; valid worlds: {list(WORLD_NAMES)}")
+    return World(name=name, **_WORLDS[name])

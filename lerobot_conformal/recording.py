@@ -1,0 +1,85 @@
+"""Recording world episodes into LeRobotDataset v3 (lerobot's own dataset class).
+
+One home for the frame layout shared by expert demos and deployment rounds: observation
+state, environment state, optional camera images (stored as video), the executed action and
+the task string, plus any extra per-frame features a caller adds (intervention flags,
+intervals, ...).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+from lerobot_conformal.envs.worlds import World
+
+
+@dataclass
+class DatasetTarget:
+    """Where a recorded dataset goes (`--dataset.*` flags)."""
+
+    repo_id: str = "local/conformal_demos"
+    root: str | None = None  # default: outputs/datasets/<repo_id>
+    push_to_hub: bool = False
+    private: bool = False
+    tags: list[str] | None = None
+
+    def resolved_root(self) -> Path:
+        return Path(self.root) if self.root else Path("outputs/datasets") / self.repo_id
+
+
+def create_dataset(
+    world: World,
+    target: DatasetTarget,
+    images: bool,
+    image_shape: tuple[int, int, int] | None = None,
+    extra_features: dict[str, dict] | None = None,
+) -> LeRobotDataset:
+    """A new, empty LeRobotDataset at the target's root for this world's frames."""
+    root = target.resolved_root()
+    if root.exists():
+        raise FileExistsError(f"dataset root {root} already exists; choose another --dataset.root or remove it")
+    features = world.dataset_features(images, image_shape)
+    features.update(extra_features or {})
+    return LeRobotDataset.create(
+        target.repo_id, world.fps, features=features, root=root, robot_type=world.robot_type, use_videos=images
+    )
+
+
+def make_frame(world: World, env, obs: dict[str, Any], action: np.ndarray, images: bool, extra: dict | None = None) -> dict:
+    """One dataset frame: the observation the action was taken in, the action, the task."""
+    state, env_state = world.state_observation(obs, env)
+    frame = {
+        "observation.state": state,
+        "observation.environment_state": env_state,
+        "action": np.asarray(action, dtype=np.float32),
+        "task": world.task,
+    }
+    if images:
+        for key, image in world.images(obs).items():
+            frame[f"observation.images.{key}"] = image
+    if extra:
+        frame.update(extra)
+    return frame
+
+
+def push(dataset: LeRobotDataset, target: DatasetTarget) -> None:
+    if target.push_to_hub:
+        dataset.push_to_hub(tags=target.tags, private=target.private)
+
+
+def image_shape_of(world: World, env, images: bool, seed: int = 0) -> tuple[int, int, int] | None:
+    """The camera image shape (H, W, C) of a world's env, from one reset."""
+    if not images:
+        return None
+    obs, _ = world.reset(env, seed)
+    first = next(iter(world.images(obs).values()))
+    return tuple(int(s) for s in first.shape)
+
+
+__all__ = ["DatasetTarget", "create_dataset", "image_shape_of", "make_frame", "push"]

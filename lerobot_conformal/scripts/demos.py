@@ -1,0 +1,99 @@
+"""lerobot-conformal-demos: record scripted-expert demos of a world into a LeRobotDataset.
+
+    lerobot-conformal-demos --world=conformal_reach --strategy=left --episodes=50 \\
+        --dataset.repo_id=me/reach_left --dataset.root=data/reach_left [--images=true] \\
+        [--dataset.push_to_hub=true]
+
+Each demo is one episode (observation.state, observation.environment_state, optional camera
+video, action, task). Failed expert episodes are dropped unless --keep_failures=true; the
+seeds of the kept ones are consecutive from --seed, skipping failures.
+"""
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import draccus
+from tqdm import tqdm
+
+from lerobot_conformal.recording import DatasetTarget
+
+
+@dataclass
+class DemosConfig:
+    world: str = "conformal_reach"
+    strategy: str | None = None  # default: the world's first strategy
+    episodes: int = 50
+    images: bool = False
+    seed: int = 0
+    keep_failures: bool = False
+    expert_speed: float | None = None  # conformal_reach only: scales the expert's commands
+    dataset: DatasetTarget = field(default_factory=lambda: DatasetTarget(repo_id="local/conformal_reach_demos"))
+
+
+def record_demos(cfg: DemosConfig, progress: bool = True) -> dict:
+    """Record the demos; returns {"root", "episodes", "attempts", "successes", "seconds"}."""
+    from lerobot_conformal.envs.worlds import get_world
+    from lerobot_conformal.recording import create_dataset, image_shape_of, make_frame, push
+
+    world = get_world(cfg.world)
+    params = {"speed": cfg.expert_speed} if cfg.expert_speed is not None else {}
+    if params and world.name != "conformal_reach":
+        raise ValueError("--expert_speed applies to conformal_reach only")
+    expert = world.make_expert(cfg.strategy, **params)
+    if cfg.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {cfg.episodes}")
+    env = world.make_env(cfg.images)
+    start = time.perf_counter()
+    dataset = create_dataset(world, cfg.dataset, cfg.images, image_shape_of(world, env, cfg.images, cfg.seed))
+    kept, attempts, successes = 0, 0, 0
+    bar = tqdm(total=cfg.episodes, desc=f"demos {world.name}/{expert.strategy}", unit="ep", disable=not progress)
+    try:
+        seed = cfg.seed
+        while kept < cfg.episodes:
+            if attempts >= 3 * cfg.episodes + 10:
+                raise RuntimeError(f"the expert failed too often: {successes} successes in {attempts} attempts")
+            obs, _ = world.reset(env, seed)
+            seed += 1
+            attempts += 1
+            info = {}
+            for _ in range(world.max_steps):
+                action = expert.act(world.expert_observation(env, obs))
+                dataset.add_frame(make_frame(world, env, obs, action, cfg.images))
+                obs, _, terminated, truncated, info = env.step(action)
+                if terminated or truncated:
+                    break
+            success = world.success(info)
+            successes += success
+            if success or cfg.keep_failures:
+                dataset.save_episode()
+                kept += 1
+                bar.update(1)
+            else:
+                dataset.clear_episode_buffer()
+    finally:
+        bar.close()
+        dataset.finalize()  # also when interrupted: what was saved stays readable
+        env.close()
+    push(dataset, cfg.dataset)
+    return {
+        "root": str(cfg.dataset.resolved_root()),
+        "episodes": kept,
+        "attempts": attempts,
+        "successes": successes,
+        "seconds": time.perf_counter() - start,
+    }
+
+
+@draccus.wrap()
+def main(cfg: DemosConfig) -> None:
+    logging.basicConfig(level=logging.INFO)
+    result = record_demos(cfg)
+    print(
+        f"recorded {result['episodes']} demos ({result['successes']}/{result['attempts']} expert successes) "
+        f"in {result['seconds']:.1f} s to {result['root']}"
+    )
+
+
+if __name__ == "__main__":
+    main()
