@@ -50,8 +50,7 @@ class World:
 
     def reset(self, env: gym.Env, seed: int, layout_offset: tuple[float, float] = (0.0, 0.0)):
         """Reset for one episode, reproducibly from `seed`."""
-        if self.name == "panda_pick":
-            np.random.seed(seed)  # gym_hil samples the cube from the global RNG
+        if self.name == "panda_pick":  # seeded through SeedGlobalRandom
             if layout_offset != (0.0, 0.0):
                 raise ValueError("environment shifts (layout_offset) are only available in conformal_reach")
             return env.reset(seed=seed)
@@ -105,16 +104,30 @@ def _make_reach(images: bool) -> gym.Env:
     return gym.make("lerobot_conformal/ConformalReach-v0", obs_type="pixels_agent_pos" if images else "state")
 
 
+class SeedGlobalRandom(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """gym_hil draws the cube position from the global np.random, so reset(seed=...) alone
+    is not reproducible; this wrapper seeds np.random from the reset seed first."""
+
+    def __init__(self, env: gym.Env) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.Wrapper.__init__(self, env)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        if seed is not None:
+            np.random.seed(seed)
+        return self.env.reset(seed=seed, options=options)
+
+
 def _make_pick(images: bool) -> gym.Env:
     import gym_hil  # noqa: F401  (registers gym_hil/*)
 
-    return gym.make(
+    return SeedGlobalRandom(gym.make(
         "gym_hil/PandaPickCube-v0",
         reset_delay_seconds=0.0,
         random_block_position=True,
         image_obs=images,
         render_mode="rgb_array",
-    )
+    ))
 
 
 _WORLDS = {
