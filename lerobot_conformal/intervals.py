@@ -73,7 +73,7 @@ def validate_groups(groups: Sequence[ScoreGroup], action_dim: int) -> None:
 class UncertaintySpec:
     """How u_t is read off the interval: which groups, which horizon steps, mean or max."""
 
-    groups: list[str] | None = None  # None: every group
+    groups: list[str] | None = None  # None: the group named "position" if there is one, else every group
     horizon_steps: int = 5  # the first this many horizon steps of the chunk
     reduce: str = "mean"
 
@@ -275,7 +275,10 @@ class ChunkIntervals:
         return ok
 
     def _uncertainty_columns(self, spec: UncertaintySpec) -> list[int]:
-        names = spec.groups if spec.groups is not None else self.group_names
+        if spec.groups is not None:
+            names = spec.groups
+        else:
+            names = ["position"] if "position" in self.group_names else self.group_names
         unknown = [n for n in names if n not in self.group_names]
         if unknown:
             raise ValueError(f"uncertainty groups {unknown} unknown; score groups are {self.group_names}")

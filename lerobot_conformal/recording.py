@@ -13,10 +13,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_conformal.envs.worlds import World
+from lerobot_conformal.lerobot_compat import patch_length_one_episode_stats
 
 
 @dataclass
@@ -41,6 +43,7 @@ def create_dataset(
     extra_features: dict[str, dict] | None = None,
 ) -> LeRobotDataset:
     """A new, empty LeRobotDataset at the target's root for this world's frames."""
+    patch_length_one_episode_stats()
     root = target.resolved_root()
     if root.exists():
         raise FileExistsError(f"dataset root {root} already exists; choose another --dataset.root or remove it")
@@ -51,21 +54,36 @@ def create_dataset(
     )
 
 
-def make_frame(world: World, env, obs: dict[str, Any], action: np.ndarray, images: bool, extra: dict | None = None) -> dict:
-    """One dataset frame: the observation the action was taken in, the action, the task."""
+def observation_frame(world: World, env, obs: dict[str, Any], images: bool) -> dict[str, np.ndarray]:
+    """The observation part of a frame, under the dataset's (and the policy's) feature names."""
     state, env_state = world.state_observation(obs, env)
-    frame = {
-        "observation.state": state,
-        "observation.environment_state": env_state,
-        "action": np.asarray(action, dtype=np.float32),
-        "task": world.task,
-    }
+    frame = {"observation.state": state, "observation.environment_state": env_state}
     if images:
         for key, image in world.images(obs).items():
             frame[f"observation.images.{key}"] = image
+    return frame
+
+
+def make_frame(world: World, env, obs: dict[str, Any], action: np.ndarray, images: bool, extra: dict | None = None) -> dict:
+    """One dataset frame: the observation the action was taken in, the action, the task."""
+    frame = observation_frame(world, env, obs, images)
+    frame["action"] = np.asarray(action, dtype=np.float32)
+    frame["task"] = world.task
     if extra:
         frame.update(extra)
     return frame
+
+
+def policy_batch(observation: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    """A raw (unnormalised) policy input with a batch dim from an observation frame; images
+    as float CHW in [0, 1], as LeRobotDataset gives them."""
+    batch = {}
+    for key, value in observation.items():
+        tensor = torch.from_numpy(np.ascontiguousarray(value))
+        if key.startswith("observation.images."):
+            tensor = tensor.permute(2, 0, 1).float() / 255.0
+        batch[key] = tensor.float().unsqueeze(0)
+    return batch
 
 
 def push(dataset: LeRobotDataset, target: DatasetTarget) -> None:
@@ -82,4 +100,4 @@ def image_shape_of(world: World, env, images: bool, seed: int = 0) -> tuple[int,
     return tuple(int(s) for s in first.shape)
 
 
-__all__ = ["DatasetTarget", "create_dataset", "image_shape_of", "make_frame", "push"]
+__all__ = ["DatasetTarget", "create_dataset", "image_shape_of", "make_frame", "observation_frame", "policy_batch", "push"]

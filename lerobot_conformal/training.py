@@ -45,6 +45,7 @@ def train_policy(
     seed: int = 1000,
     log_freq: int = 50,
     episodes: list[int] | None = None,
+    num_workers: int = 1,
 ) -> Path:
     """Train `policy` (a fresh config) or fine-tune the checkpoint at `pretrained_path` on a
     local LeRobotDataset for `steps` steps; return the final `pretrained_model` directory.
@@ -67,7 +68,7 @@ def train_policy(
         output_dir=output_dir,
         steps=steps,
         batch_size=batch_size,
-        num_workers=0,
+        num_workers=num_workers,  # one loader process: batches load while the other core trains
         seed=seed,
         log_freq=log_freq,
         save_freq=steps,

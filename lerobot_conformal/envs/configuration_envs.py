@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
-from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGE, OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
 from lerobot_conformal.envs import REACH_GYM_ID, REACH_MAX_STEPS
 
@@ -31,13 +31,13 @@ class ConformalReachEnvConfig(EnvConfig):
             ACTION: ACTION,
             "agent_pos": OBS_STATE,
             "environment_state": OBS_ENV_STATE,
-            "pixels": OBS_IMAGE,
+            "pixels/overview": f"{OBS_IMAGES}.overview",
         }
     )
 
     def __post_init__(self) -> None:
         if self.obs_type == "pixels_agent_pos":
-            self.features["pixels"] = PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3))
+            self.features["pixels/overview"] = PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3))
 
     @property
     def package_name(self) -> str:

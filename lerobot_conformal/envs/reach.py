@@ -11,7 +11,8 @@ Action (4,) in [-1, 1]: a position/yaw increment of the servo targets, scaled by
 (the action space's bounds), NaN raises. Observation:
 - agent_pos (8): effector x, y, z, yaw and their velocities;
 - environment_state (8): goal x, y, z, yaw; pillar x, y, radius, height;
-- pixels (96, 96, 3) uint8 from the overview camera, when obs_type="pixels_agent_pos".
+- pixels {"overview": (96, 96, 3) uint8} from the overview camera, when
+  obs_type="pixels_agent_pos".
 
 Start, goal and pillar are drawn per episode from ranges (`ReachLayout`), shifted by an
 optional per-episode offset (environment shift, see shifts.py) passed as reset options.
@@ -92,7 +93,10 @@ class ConformalReachEnv(gym.Env):
             "environment_state": spaces.Box(-np.inf, np.inf, (8,), dtype=np.float32),
         }
         if obs_type == "pixels_agent_pos":
-            state["pixels"] = spaces.Box(0, 255, (self.image_size, self.image_size, 3), dtype=np.uint8)
+            # A dict of cameras, as gym_hil and aloha have: lerobot maps pixels/<name> to
+            # observation.images.<name>.
+            image = spaces.Box(0, 255, (self.image_size, self.image_size, 3), dtype=np.uint8)
+            state["pixels"] = spaces.Dict({"overview": image})
         self.observation_space = spaces.Dict(state)
         self._renderer: mujoco.Renderer | None = None
         self.goal = np.zeros(4)
@@ -184,5 +188,5 @@ class ConformalReachEnv(gym.Env):
             "environment_state": np.concatenate([self.goal, self.pillar]).astype(np.float32),
         }
         if self.obs_type == "pixels_agent_pos":
-            obs["pixels"] = self.render()
+            obs["pixels"] = {"overview": self.render()}
         return obs

@@ -38,6 +38,17 @@ class World:
     _expert: Callable[..., Any]
     action_low: np.ndarray
     action_high: np.ndarray
+    position_scale: float  # metres per unit of the xyz action dims (for drawing the tube)
+
+    def effector_position(self, state: np.ndarray) -> np.ndarray:
+        """The end effector's xyz from observation.state."""
+        return np.asarray(state[:3] if self.name == "conformal_reach" else state[-3:], dtype=np.float64)
+
+    def scene(self, env_state: np.ndarray) -> dict[str, np.ndarray]:
+        """Named scene objects from observation.environment_state (for rerun)."""
+        if self.name == "conformal_reach":
+            return {"goal": env_state[:3], "pillar": env_state[4:8]}
+        return {"cube": env_state[:3]}
 
     def make_env(self, images: bool = False) -> gym.Env:
         return self._make(images)
@@ -73,9 +84,7 @@ class World:
         pixels = obs.get("pixels")
         if pixels is None:
             return {}
-        if isinstance(pixels, dict):
-            return {key: np.asarray(value) for key, value in pixels.items()}
-        return {self.image_keys[0]: np.asarray(pixels)}
+        return {key: np.asarray(value) for key, value in pixels.items()}
 
     @staticmethod
     def success(info: dict[str, Any]) -> bool:
@@ -135,13 +144,13 @@ _WORLDS = {
         task="Reach the green pose without touching the red pillar.",
         fps=10, max_steps=100, strategies=REACH_STRATEGIES, state_dim=8, env_state_dim=8, action_dim=4,
         robot_type="conformal_reach_effector", image_keys=("overview",), _make=_make_reach, _expert=ReachExpert,
-        action_low=np.full(4, -1.0), action_high=np.full(4, 1.0),
+        action_low=np.full(4, -1.0), action_high=np.full(4, 1.0), position_scale=0.03,
     ),
     "panda_pick": dict(
         task="Pick up the cube.",
         fps=10, max_steps=100, strategies=PICK_STRATEGIES, state_dim=18, env_state_dim=3, action_dim=4,
         robot_type="panda", image_keys=("front", "wrist"), _make=_make_pick, _expert=PickExpert,
-        action_low=np.array([-1.0, -1.0, -1.0, 0.0]), action_high=np.array([1.0, 1.0, 1.0, 2.0]),
+        action_low=np.array([-1.0, -1.0, -1.0, 0.0]), action_high=np.array([1.0, 1.0, 1.0, 2.0]), position_scale=0.025,
     ),
 }  # fmt: skip
 

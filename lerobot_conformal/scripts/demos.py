@@ -20,6 +20,11 @@ from lerobot_conformal.recording import DatasetTarget
 
 
 @dataclass
+class DemosDataset(DatasetTarget):
+    repo_id: str = "local/conformal_reach_demos"  # a class default: see dagger/config.py
+
+
+@dataclass
 class DemosConfig:
     world: str = "conformal_reach"
     strategy: str | None = None  # default: the world's first strategy
@@ -28,7 +33,7 @@ class DemosConfig:
     seed: int = 0
     keep_failures: bool = False
     expert_speed: float | None = None  # conformal_reach only: scales the expert's commands
-    dataset: DatasetTarget = field(default_factory=lambda: DatasetTarget(repo_id="local/conformal_reach_demos"))
+    dataset: DatasetTarget = field(default_factory=DemosDataset)
 
 
 def record_demos(cfg: DemosConfig, progress: bool = True) -> dict:
@@ -88,6 +93,9 @@ def record_demos(cfg: DemosConfig, progress: bool = True) -> dict:
 @draccus.wrap()
 def main(cfg: DemosConfig) -> None:
     logging.basicConfig(level=logging.INFO)
+    import datasets
+
+    datasets.disable_progress_bars()  # one "Map" bar per saved episode would drown ours
     result = record_demos(cfg)
     print(
         f"recorded {result['episodes']} demos ({result['successes']}/{result['attempts']} expert successes) "

@@ -126,6 +126,12 @@ class ConformalPolicy(PreTrainedPolicy):
         self.base.reset()
         self._reset_episode_state()
 
+    def replan(self) -> None:
+        """Drop the base's queued actions (and observation history) so its next action is
+        planned from the current state, e.g. when the expert hands control back. Unlike
+        reset(), the step count and the recorded chunks awaiting labels are kept."""
+        self.base.reset()
+
     def _reset_episode_state(self) -> None:
         self.intervals.clear_history()
         run = self._run

@@ -1,0 +1,123 @@
+"""Configuration of `lerobot-conformal-dagger` (draccus: `--flag=value`, `--config_path`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from lerobot_conformal.dagger.gates import GATE_TYPES
+from lerobot_conformal.envs.shifts import ShiftSchedule
+from lerobot_conformal.intervals import ScoreGroup
+from lerobot_conformal.policies.conformal.configuration_conformal import ConformalSettings
+from lerobot_conformal.recording import DatasetTarget
+
+BASE_TYPES = ("act", "diffusion")
+RECORD_MODES = ("all", "intervened")
+
+
+@dataclass
+class PolicySource:
+    """The policy to deploy: a checkpoint (`--policy.path`, a base ACT/Diffusion one is
+    wrapped, a conformal one used as is), or a fresh base trained on expert demos of the
+    shift schedule's first strategy."""
+
+    path: str | None = None
+    type: str = "act"  # base type trained when no path is given
+    demos: int = 50  # expert demos to train it on
+    calibration_demos: int = 10  # extra held-out demos for the split-conformal warm start (0: none)
+    train_steps: int = 800
+    lr: float = 3e-4  # optimizer lr of a fresh base (lerobot's presets suit their large defaults)
+    # Base config overrides for a fresh base (small, CPU-friendly defaults).
+    chunk_size: int = 10
+    n_action_steps: int = 1
+    dim_model: int = 64
+    horizon: int = 16  # diffusion only
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        if self.type not in BASE_TYPES:
+            raise ValueError(f"policy.type must be one of {BASE_TYPES}, got {self.type!r}")
+        for name in ("demos", "train_steps", "chunk_size", "n_action_steps", "dim_model"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"policy.{name} must be >= 1, got {getattr(self, name)}")
+        if self.calibration_demos < 0:
+            raise ValueError(f"policy.calibration_demos must be >= 0, got {self.calibration_demos}")
+
+
+@dataclass
+class GateConfig:
+    type: str = "conformal"  # "conformal" (ConformalDAgger) or "human" (HG-DAgger)
+    p_h: float = 0.05  # probability per step that the (simulated) human steps in on their own
+    handover_steps: int = 1  # once the expert takes over it keeps control this many steps
+
+    def __post_init__(self) -> None:
+        if self.type not in GATE_TYPES:
+            raise ValueError(f"gate.type must be one of {list(GATE_TYPES)}, got {self.type!r}")
+        if not 0.0 <= self.p_h <= 1.0:
+            raise ValueError(f"gate.p_h must be in [0, 1], got {self.p_h}")
+        if self.handover_steps < 1:
+            raise ValueError(f"gate.handover_steps must be >= 1, got {self.handover_steps}")
+
+
+# Nested configs carry their defaults as class defaults: draccus builds a nested dataclass
+# from its class when any of its fields is given on the command line, so a default_factory
+# that sets other values would be silently dropped.
+@dataclass
+class ExpertShift(ShiftSchedule):
+    kind: str = "sudden"
+    before: str = "left"
+    after: str = "right"
+    at_episode: int = 20  # round 2 of 10-episode rounds
+
+
+@dataclass
+class DeploymentConformal(ConformalSettings):
+    # Both worlds act with xyz steps in dims 0-2 (a metre-like group: one ball) and one more
+    # dim (yaw or gripper) on its own; u_t reads the position group (ALGORITHM.md sec. 4).
+    score_groups: list[ScoreGroup] = field(
+        default_factory=lambda: [ScoreGroup("position", [0, 1, 2], "norm"), ScoreGroup("dim3", [3], "signed")]
+    )
+
+
+@dataclass
+class DeploymentDataset(DatasetTarget):
+    repo_id: str = "local/conformal_dagger"
+
+
+@dataclass
+class DaggerConfig:
+    world: str = "conformal_reach"
+    images: bool = False
+    shift: ExpertShift = field(default_factory=ExpertShift)
+    policy: PolicySource = field(default_factory=PolicySource)
+    conformal: DeploymentConformal = field(default_factory=DeploymentConformal)
+    gate: GateConfig = field(default_factory=GateConfig)
+    rounds: int = 6
+    episodes_per_round: int = 10
+    finetune_steps: int = 200
+    batch_size: int = 32
+    dataset: DeploymentDataset = field(default_factory=DeploymentDataset)
+    record: str = "all"  # "all" frames, or only the "intervened" segments
+    output_dir: Path = Path("outputs/dagger")
+    seed: int = 0
+    resume: bool = False
+    viz: str = "none"  # rerun: "none", "save" (an .rrd in output_dir), "spawn", "connect"
+    display_ip: str | None = None
+    display_port: int = 9876
+
+    def __post_init__(self) -> None:
+        if self.rounds < 1 or self.episodes_per_round < 1:
+            raise ValueError(f"rounds and episodes_per_round must be >= 1, got {self.rounds}, {self.episodes_per_round}")
+        if self.finetune_steps < 0:
+            raise ValueError(f"finetune_steps must be >= 0, got {self.finetune_steps}")
+        if self.record not in RECORD_MODES:
+            raise ValueError(f"record must be one of {RECORD_MODES}, got {self.record!r}")
+        if self.viz not in ("none", "save", "spawn", "connect"):
+            raise ValueError(f"viz must be one of none, save, spawn, connect; got {self.viz!r}")
+        if self.viz == "connect" and not self.display_ip:
+            raise ValueError("viz=connect needs --display_ip (and --display_port)")
+        self.output_dir = Path(self.output_dir)
+
+    @property
+    def total_episodes(self) -> int:
+        return self.rounds * self.episodes_per_round

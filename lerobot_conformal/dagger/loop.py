@@ -1,0 +1,467 @@
+"""The ConformalDAgger deployment loop (ALGORITHM.md sec. 4), in simulation.
+
+Per control step: the policy's action and interval (ConformalPolicy), the gate's p_r, coin
+flips for the robot's query and the human's own intervention p_h, p_t = 1 - (1 - p_r)(1 - p_h).
+If labelled, the expert acts (its action is executed and recorded with intervention = true)
+and the policy observes the label with p_t; otherwise the policy acts and observes that no
+label came. Once the expert takes over it keeps control `gate.handover_steps` steps (labels
+with p_t = 1), then hands back and the policy replans.
+
+Between rounds the base policy inside the ConformalPolicy is fine-tuned with lerobot's
+trainer on the base demos plus every intervened segment so far; the IQT state carries over.
+
+Outputs in output_dir: dataset/ (deployment episodes, LeRobotDataset v3), train_data/ (demos +
+interventions), checkpoints/ (one conformal checkpoint per round), episodes.jsonl, state.json,
+metrics.json, report.md and report.png. A Ctrl-C drops the episode in progress, finalizes
+the datasets and keeps everything up to the last finished episode; --resume=true continues.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from lerobot_conformal.dagger.config import DaggerConfig
+from lerobot_conformal.dagger.gates import Gate, StepContext, make_gate
+from lerobot_conformal.envs.worlds import World, get_world
+from lerobot_conformal.recording import DatasetTarget, create_dataset, image_shape_of, make_frame, observation_frame, policy_batch
+
+logger = logging.getLogger(__name__)
+
+SOURCE_NONE, SOURCE_ROBOT, SOURCE_HUMAN = 0, 1, 2
+
+
+def deployment_features(action_dim: int) -> dict[str, dict]:
+    """Per-frame features of deployment episodes, beyond the world's observation/action."""
+    vector = {"dtype": "float32", "shape": (action_dim,), "names": None}
+    scalar = {"dtype": "float32", "shape": (1,), "names": None}
+    flag = {"dtype": "bool", "shape": (1,), "names": None}
+    return {
+        "intervention": dict(flag),  # as lerobot's dagger strategy names it
+        "policy_action": dict(vector),  # what the policy would have done (real units)
+        "interval_lo": dict(vector),  # its interval for the executed step
+        "interval_hi": dict(vector),
+        "uncertainty": dict(scalar),  # u_t
+        "query_source": {"dtype": "int64", "shape": (1,), "names": None},  # 0 none, 1 robot, 2 human
+        "label_probability": dict(scalar),  # p_t
+        "robot_query_probability": dict(scalar),  # p_r
+        "covered": dict(flag),  # the expert's action lay in the interval (known at every step in sim)
+        "episode_success": dict(flag),
+    }
+
+
+@dataclass
+class EpisodeResult:
+    index: int
+    strategy: str
+    seed: int
+    success: bool
+    steps: int
+    frames: list[dict] = field(repr=False)
+    uncertainty: list[float] = field(repr=False)
+    action_error: list[float] = field(repr=False)
+    covered: list[bool] = field(repr=False)
+    width: list[float] = field(repr=False)
+    sources: list[int] = field(repr=False)
+
+    def summary(self, round_index: int) -> dict[str, Any]:
+        sources = np.array(self.sources)
+        return {
+            "episode": self.index,
+            "round": round_index,
+            "strategy": self.strategy,
+            "seed": self.seed,
+            "success": self.success,
+            "steps": self.steps,
+            "labels": int((sources > 0).sum()),
+            "queries_robot": int((sources == SOURCE_ROBOT).sum()),
+            "queries_human": int((sources == SOURCE_HUMAN).sum()),
+            "action_error": float(np.mean(self.action_error)),
+            "coverage": float(np.mean(self.covered)),
+            "mean_width": float(np.mean(self.width)),
+            "uncertainty": [round(u, 5) for u in self.uncertainty],
+            "sources": self.sources,
+        }
+
+
+def run_episode(
+    policy, preprocessor, postprocessor, world: World, env, expert, gate: Gate, cfg: DaggerConfig, index: int,
+    round_index: int = 0, viz=None,
+) -> EpisodeResult:
+    """One bounded task attempt under the gate; nothing is written, frames are returned."""
+    seed = cfg.seed * 100_003 + index
+    expert.strategy = cfg.shift.strategy(index)
+    rng = np.random.default_rng([cfg.seed, index])  # the coin flips of this episode
+    obs, _ = world.reset(env, seed, cfg.shift.layout_offset_for(index))
+    policy.reset()
+    p_h = cfg.gate.p_h
+    p_floor = policy.config.conformal.p_min
+    handover_left, control, was_labelled = 0, SOURCE_NONE, False
+    result = EpisodeResult(index, expert.strategy, seed, False, 0, [], [], [], [], [], [])
+    info: dict = {}
+    for t in range(world.max_steps):
+        observation = observation_frame(world, env, obs, cfg.images)
+        batch = preprocessor(policy_batch(observation))
+        with torch.no_grad():
+            robot_action = postprocessor(policy.select_action(batch))[0].cpu().numpy().astype(np.float64)
+        interval = policy.current_interval()
+        lo, hi = interval.lo[0], interval.hi[0]
+        u = float(policy.last_uncertainty[0])
+        expert_action = np.asarray(expert.act(world.expert_observation(env, obs)), dtype=np.float64)
+        ctx = StepContext(t, obs, batch, interval.prediction[0], lo, hi, u, policy)
+        robot_coin, human_coin = rng.random(), rng.random()  # drawn every step: reproducible
+        if handover_left > 0:
+            p_r, p_t, source, handover_left = 1.0, 1.0, control, handover_left - 1
+        else:
+            p_r = float(gate.query_probability(ctx))
+            if not 0.0 <= p_r <= 1.0:
+                raise ValueError(f"gate {gate.name!r} returned p_r = {p_r}, outside [0, 1]")
+            p_t = 1.0 - (1.0 - p_r) * (1.0 - p_h)
+            source = SOURCE_ROBOT if robot_coin < p_r else SOURCE_HUMAN if human_coin < p_h else SOURCE_NONE
+            if source != SOURCE_NONE:
+                control, handover_left = source, cfg.gate.handover_steps - 1
+        labelled = source != SOURCE_NONE
+        covered = policy.intervals.contains(interval, 0, expert_action)
+        if labelled:
+            executed = expert_action
+            policy.observe(expert_action, p_t)
+            gate.on_label(ctx, expert_action)
+        else:
+            if was_labelled:
+                policy.replan()  # control comes back: plan from the state the expert left
+            executed = robot_action
+            policy.observe(None, max(p_t, p_floor))  # a step with no label still counts
+        was_labelled = labelled
+        result.uncertainty.append(u)
+        result.action_error.append(float(np.linalg.norm(robot_action - expert_action)))
+        result.covered.append(bool(covered))
+        result.width.append(float(np.mean(hi - lo)))
+        result.sources.append(int(source))
+        extra = {
+            "intervention": np.array([labelled]),
+            "policy_action": robot_action.astype(np.float32),
+            "interval_lo": lo.astype(np.float32),
+            "interval_hi": hi.astype(np.float32),
+            "uncertainty": np.array([u], dtype=np.float32),
+            "query_source": np.array([source], dtype=np.int64),
+            "label_probability": np.array([p_t], dtype=np.float32),
+            "robot_query_probability": np.array([p_r], dtype=np.float32),
+            "covered": np.array([covered]),
+        }
+        result.frames.append(make_frame(world, env, obs, executed, cfg.images, extra))
+        if viz is not None:
+            viz.log_step(
+                episode=index, round_index=round_index, step=t,
+                effector=world.effector_position(observation["observation.state"]),
+                scene=world.scene(observation["observation.environment_state"]), interval=interval,
+                uncertainty=u, label=expert_action if labelled else None, source=source, covered=covered,
+                images=world.images(obs) if cfg.images else None,
+            )  # fmt: skip
+        obs, _, terminated, truncated, info = env.step(executed.astype(np.float32))
+        if terminated or truncated:
+            break
+    gate.on_episode_end()
+    result.success = world.success(info)
+    result.steps = len(result.frames)
+    for frame in result.frames:
+        frame["episode_success"] = np.array([result.success])
+    return result
+
+
+def intervened_segments(frames: list[dict]) -> list[list[dict]]:
+    """Consecutive runs of intervened frames (each becomes one training episode, so action
+    chunks never span a hand-back)."""
+    segments, current = [], []
+    for frame in frames:
+        if bool(frame["intervention"][0]):
+            current.append(frame)
+        elif current:
+            segments.append(current)
+            current = []
+    if current:
+        segments.append(current)
+    return segments
+
+
+BASE_KEYS_PREFIX = ("observation.", "action", "task")
+
+
+def base_frame(frame: dict) -> dict:
+    """The frame restricted to the world's base features (what the policy trains on)."""
+    return {k: v for k, v in frame.items() if k.startswith(BASE_KEYS_PREFIX) and k not in ("policy_action",)}
+
+
+class Run:
+    """State of one lerobot-conformal-dagger run in its output directory."""
+
+    def __init__(self, cfg: DaggerConfig) -> None:
+        self.cfg = cfg
+        self.out = cfg.output_dir
+        self.world = get_world(cfg.world)
+        cfg.shift.validate_strategies(self.world.strategies)
+        self.state_path = self.out / "state.json"
+        self.episodes_path = self.out / "episodes.jsonl"
+
+    # ------------------------------------------------------------- persistence
+    def load_state(self) -> dict:
+        return json.loads(self.state_path.read_text())
+
+    def save_state(self, state: dict) -> None:
+        tmp = self.state_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(state, indent=2))
+        tmp.replace(self.state_path)
+
+    def episode_summaries(self) -> list[dict]:
+        if not self.episodes_path.exists():
+            return []
+        return [json.loads(line) for line in self.episodes_path.read_text().splitlines() if line.strip()]
+
+    def save_policy(self, policy, preprocessor, postprocessor, path: Path) -> Path:
+        tmp = path.with_name(path.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        policy.save_pretrained(tmp)
+        preprocessor.save_pretrained(tmp)
+        postprocessor.save_pretrained(tmp)
+        shutil.rmtree(path, ignore_errors=True)
+        tmp.rename(path)
+        return path
+
+
+def load_policy(path: Path, device: str = "cpu"):
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_conformal.policies.conformal.modeling_conformal import ConformalPolicy
+
+    policy = ConformalPolicy.from_pretrained(path)
+    policy.to(device)
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(path))
+    return policy, pre, post
+
+
+def _open_dataset(world: World, target: DatasetTarget, images: bool, image_shape, extra: dict | None, resume: bool):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    if resume and target.resolved_root().exists():
+        from lerobot_conformal.lerobot_compat import patch_length_one_episode_stats
+
+        patch_length_one_episode_stats()
+        return LeRobotDataset.resume(target.repo_id, root=target.resolved_root())
+    return create_dataset(world, target, images, image_shape, extra)
+
+
+def copy_demos(source_repo_id: str, source_root: Path, episodes: list[int], dataset) -> int:
+    """Copy base demos into the training dataset (same features), episode by episode."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    demos = LeRobotDataset(source_repo_id, root=source_root, episodes=episodes, video_backend="pyav")
+    keys = [k for k in dataset.features if k.startswith("observation.") or k == "action"]
+    current, copied = None, 0
+    for i in tqdm(range(len(demos)), desc="copy demos", unit="frame"):
+        item = demos[i]
+        episode = int(item["episode_index"])
+        if current is not None and episode != current:
+            dataset.save_episode()
+            copied += 1
+        current = episode
+        frame = {"task": item["task"]}
+        for key in keys:
+            value = item[key]
+            if key.startswith("observation.images."):  # CHW float in [0, 1] -> HWC uint8
+                value = (value.permute(1, 2, 0).clamp(0, 1) * 255).round().to(torch.uint8)
+            frame[key] = value.numpy()
+        dataset.add_frame(frame)
+    if current is not None:
+        dataset.save_episode()
+        copied += 1
+    return copied
+
+
+def prepare_initial_policy(run: Run) -> Path:
+    """The conformal checkpoint the run starts from (trained and wrapped here if needed).
+    Also sets run.demos = (repo_id, root, episodes) when base demos are available."""
+    from lerobot.configs import PreTrainedConfig
+
+    from lerobot_conformal.scripts.demos import DemosConfig, record_demos
+    from lerobot_conformal.scripts.wrap import CalibrationSource, PolicyPath, WrapConfig, wrap_checkpoint
+    from lerobot_conformal.training import train_policy
+
+    cfg, out = run.cfg, run.out
+    initial = out / "checkpoints" / "initial"
+    source = cfg.policy
+    run.demos = None
+    if source.path:
+        base = PreTrainedConfig.from_pretrained(source.path)
+        if base.type == "conformal":
+            shutil.copytree(source.path, initial)
+        else:
+            wrap_checkpoint(WrapConfig(policy=PolicyPath(source.path), output_dir=initial, conformal=cfg.conformal, device=source.device))
+        return initial
+    demos_target = DatasetTarget(repo_id=f"{cfg.dataset.repo_id}_demos", root=str(out / "demos"))
+    n_train, n_calib = source.demos, source.calibration_demos
+    record_demos(DemosConfig(
+        world=cfg.world, strategy=cfg.shift.before, episodes=n_train + n_calib, images=cfg.images,
+        seed=10_000_000 + cfg.seed, dataset=demos_target,
+    ))  # fmt: skip
+    run.demos = (demos_target.repo_id, demos_target.resolved_root(), list(range(n_train)))
+    checkpoint = train_policy(
+        dataset_repo_id=demos_target.repo_id, dataset_root=demos_target.resolved_root(), output_dir=out / "train" / "base",
+        steps=source.train_steps, policy=fresh_base_config(source), batch_size=cfg.batch_size, seed=cfg.seed,
+        episodes=list(range(n_train)),
+    )  # fmt: skip
+    calibration = CalibrationSource()
+    if n_calib:
+        calibration = CalibrationSource(demos_target.repo_id, str(demos_target.resolved_root()), list(range(n_train, n_train + n_calib)))
+    _, _, q0 = wrap_checkpoint(WrapConfig(policy=PolicyPath(str(checkpoint)), output_dir=initial, conformal=cfg.conformal,
+                                          calibration=calibration, device=source.device))  # fmt: skip
+    if q0 is not None:
+        logger.info("split-conformal warm start from %d held-out frames", q0["frames"])
+    return initial
+
+
+def fresh_base_config(source) -> Any:
+    """A small ACT or Diffusion config for training a base on the demos (CPU-friendly)."""
+    if source.type == "act":
+        from lerobot.policies.act.configuration_act import ACTConfig
+
+        return ACTConfig(
+            chunk_size=source.chunk_size, n_action_steps=source.n_action_steps, dim_model=source.dim_model,
+            n_heads=4, dim_feedforward=4 * source.dim_model, n_encoder_layers=2, n_decoder_layers=1,
+            use_vae=False, device=source.device, push_to_hub=False,
+            # ACT's preset lr (1e-5) is for its 50M-parameter default; this one is ~0.2M.
+            optimizer_lr=source.lr, optimizer_lr_backbone=source.lr,
+        )  # fmt: skip
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    return DiffusionConfig(
+        n_obs_steps=2, horizon=source.horizon, n_action_steps=source.n_action_steps, down_dims=(64, 128),
+        kernel_size=3, n_groups=8, diffusion_step_embed_dim=64, num_train_timesteps=50, num_inference_steps=10,
+        optimizer_lr=source.lr, device=source.device, push_to_hub=False,
+    )  # fmt: skip
+
+
+def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
+    """Run (or resume) every round; returns the report dict (also written to metrics.json)."""
+    from lerobot_conformal.dagger.report import write_report
+    from lerobot_conformal.training import train_policy
+
+    run = Run(cfg)
+    out = run.out
+    if cfg.resume:
+        if not run.state_path.exists():
+            raise FileNotFoundError(f"--resume=true but {run.state_path} does not exist: nothing to resume")
+        state = run.load_state()
+        if state.get("config_world") != cfg.world:
+            raise ValueError(f"the run in {out} is for world {state.get('config_world')!r}, not {cfg.world!r}")
+    else:
+        if out.exists() and any(out.iterdir()):
+            raise FileExistsError(f"output_dir {out} exists and is not empty: pass --resume=true or another --output_dir")
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(json.dumps(_config_dict(cfg), indent=2, default=str))
+        initial = prepare_initial_policy(run)
+        live = run.save_policy(*load_policy(initial, cfg.policy.device), out / "live")
+        state = {"config_world": cfg.world, "next_episode": 0, "finetuned_rounds": [], "live": str(live),
+                 "demos": [run.demos[0], str(run.demos[1]), run.demos[2]] if run.demos else None, "checkpoints": {}}  # fmt: skip
+        run.save_state(state)
+
+    world = run.world
+    policy, pre, post = load_policy(Path(state["live"]), cfg.policy.device)
+    gate = make_gate(cfg.gate.type, policy.config.conformal.ask)
+    env = world.make_env(cfg.images)
+    expert = world.make_expert(cfg.shift.before)
+    image_shape = image_shape_of(world, env, cfg.images, 0)
+    deploy_target = DatasetTarget(
+        repo_id=cfg.dataset.repo_id, root=cfg.dataset.root or str(out / "dataset"),
+        push_to_hub=cfg.dataset.push_to_hub, private=cfg.dataset.private, tags=cfg.dataset.tags,
+    )  # fmt: skip
+    train_target = DatasetTarget(repo_id=f"{cfg.dataset.repo_id}_train", root=str(out / "train_data"))
+    resume_datasets = cfg.resume
+    deploy = _open_dataset(world, deploy_target, cfg.images, image_shape, deployment_features(world.action_dim), resume_datasets)
+    train_exists = train_target.resolved_root().exists()
+    train = _open_dataset(world, train_target, cfg.images, image_shape, None, resume_datasets)
+    if not train_exists and state.get("demos"):
+        repo, root, episodes = state["demos"]
+        copy_demos(repo, Path(root), episodes, train)
+    viz = None
+    if cfg.viz != "none":
+        from lerobot_conformal.viz import TubeLogger
+
+        viz = TubeLogger.from_config(cfg, policy, out)
+    interrupted = False
+    try:
+        for r in range(cfg.rounds):
+            if r in state["finetuned_rounds"]:
+                continue
+            first, stop = r * cfg.episodes_per_round, (r + 1) * cfg.episodes_per_round
+            todo = range(max(first, state["next_episode"]), stop)
+            bar = tqdm(todo, desc=f"round {r}", unit="ep", disable=not progress)
+            for k in bar:
+                result = run_episode(policy, pre, post, world, env, expert, gate, cfg, k, r, viz)
+                frames = result.frames if cfg.record == "all" else [f for s in intervened_segments(result.frames) for f in s]
+                if frames:
+                    for frame in frames:
+                        deploy.add_frame(dict(frame))  # add_frame pops keys: keep ours whole
+                    deploy.save_episode()
+                for segment in intervened_segments(result.frames):
+                    for frame in segment:
+                        train.add_frame(base_frame(frame))
+                    train.save_episode()
+                summary = result.summary(r)
+                with run.episodes_path.open("a") as f:
+                    f.write(json.dumps(summary) + "\n")
+                run.save_policy(policy, pre, post, out / "live")
+                state["next_episode"] = k + 1
+                run.save_state(state)
+                bar.set_postfix(success=summary["success"], labels=summary["labels"], u=f"{np.mean(result.uncertainty):.3f}")
+            # Fine-tune between rounds on demos + every intervened segment so far, from the
+            # policy as deployed (its IQT state included) to the next round's.
+            train.finalize()
+            deployed = run.save_policy(policy, pre, post, out / "checkpoints" / f"round_{r:02d}_deployed")
+            if cfg.finetune_steps > 0 and train.meta.total_episodes > 0:
+                checkpoint = train_policy(
+                    dataset_repo_id=train_target.repo_id, dataset_root=train_target.resolved_root(),
+                    output_dir=_fresh(out / "train" / f"round_{r:02d}"), steps=cfg.finetune_steps,
+                    pretrained_path=deployed, batch_size=cfg.batch_size, seed=cfg.seed + r,
+                )  # fmt: skip
+                policy, pre, post = load_policy(checkpoint, cfg.policy.device)
+                run.save_policy(policy, pre, post, out / "live")
+            round_checkpoint = run.save_policy(policy, pre, post, out / "checkpoints" / f"round_{r:02d}")
+            state["checkpoints"][str(r)] = str(round_checkpoint)
+            state["finetuned_rounds"].append(r)
+            run.save_state(state)
+            train = _open_dataset(world, train_target, cfg.images, image_shape, None, resume=True)
+    except KeyboardInterrupt:
+        interrupted = True
+        logger.warning("interrupted: the episode in progress was dropped; resume with --resume=true")
+        raise
+    finally:
+        deploy.finalize()
+        train.finalize()
+        env.close()
+        if viz is not None:
+            viz.close()
+        report = write_report(run, cfg, interrupted=interrupted)
+    from lerobot_conformal.recording import push
+
+    push(deploy, deploy_target)
+    return report
+
+
+def _fresh(path: Path) -> Path:
+    """lerobot's trainer refuses an existing output dir: clear a leftover of an interrupted run."""
+    shutil.rmtree(path, ignore_errors=True)
+    return path
+
+
+def _config_dict(cfg: DaggerConfig) -> dict:
+    import draccus
+
+    return draccus.encode(cfg)

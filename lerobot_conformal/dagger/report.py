@@ -1,0 +1,148 @@
+"""The run's report: metrics.json (per round), report.png and report.md, from episodes.jsonl."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def round_metrics(episodes: list[dict], rounds: int) -> list[dict[str, Any]]:
+    """One object per round with at least the fields the issue names; step-weighted means."""
+    metrics = []
+    for r in range(rounds):
+        eps = [e for e in episodes if e["round"] == r]
+        if not eps:
+            continue
+        steps = np.array([e["steps"] for e in eps], dtype=float)
+
+        def weighted(key: str) -> float:
+            return float(np.sum([e[key] * e["steps"] for e in eps]) / steps.sum())
+
+        metrics.append(
+            {
+                "round": r,
+                "episodes": len(eps),
+                "steps": int(steps.sum()),
+                "success_rate": float(np.mean([e["success"] for e in eps])),
+                "action_error": weighted("action_error"),
+                "coverage": weighted("coverage"),
+                "mean_width": weighted("mean_width"),
+                "queries_robot": int(sum(e["queries_robot"] for e in eps)),
+                "queries_human": int(sum(e["queries_human"] for e in eps)),
+                "labels": int(sum(e["labels"] for e in eps)),
+                "query_rate_robot": float(sum(e["queries_robot"] for e in eps) / steps.sum()),
+                "strategies": sorted({e["strategy"] for e in eps}),
+            }
+        )
+    return metrics
+
+
+def shift_round(cfg) -> int | None:
+    if cfg.shift.kind == "none":
+        return None
+    return int(cfg.shift.at_episode // cfg.episodes_per_round)
+
+
+def write_report(run, cfg, interrupted: bool = False) -> dict:
+    episodes = run.episode_summaries()
+    rounds = round_metrics(episodes, cfg.rounds)
+    report = {
+        "world": cfg.world,
+        "gate": cfg.gate.type,
+        "shift": {"kind": cfg.shift.kind, "before": cfg.shift.before, "after": cfg.shift.after, "at_episode": cfg.shift.at_episode},
+        "shift_round": shift_round(cfg),
+        "tau": cfg.conformal.ask.tau,
+        "alpha": cfg.conformal.alpha,
+        "p_h": cfg.gate.p_h,
+        "complete": not interrupted and len(episodes) == cfg.total_episodes,
+        "rounds": rounds,
+    }
+    out = run.out
+    (out / "metrics.json").write_text(json.dumps(report, indent=2))
+    figure = out / "report.png"
+    if episodes:
+        plot_report(episodes, rounds, report, figure)
+    lines = [
+        f"# ConformalDAgger run: {cfg.world}, gate `{cfg.gate.type}`",
+        "",
+        f"Expert shift: {cfg.shift.kind} ({cfg.shift.before} -> {cfg.shift.after} at episode {cfg.shift.at_episode};"
+        f" first shifted round {report['shift_round']}). alpha = {cfg.conformal.alpha}, tau = {cfg.conformal.ask.tau}"
+        f" ({cfg.conformal.ask.rule}), p_h = {cfg.gate.p_h}, {cfg.episodes_per_round} episodes per round,"
+        f" {cfg.finetune_steps} fine-tuning steps between rounds.",
+        "",
+        "| round | success | action error | coverage | mean width | robot queries | human queries | labels | strategies |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for m in rounds:
+        lines.append(
+            f"| {m['round']} | {m['success_rate']:.2f} | {m['action_error']:.4f} | {m['coverage']:.3f} | {m['mean_width']:.4f} | "
+            f"{m['queries_robot']} | {m['queries_human']} | {m['labels']} | {', '.join(m['strategies'])} |"
+        )
+    if interrupted or not report["complete"]:
+        lines += ["", f"**Incomplete**: {len(episodes)} of {cfg.total_episodes} episodes; resume with `--resume=true`."]
+    lines += ["", "![run](report.png)", ""]
+    (out / "report.md").write_text("\n".join(lines))
+    return report
+
+
+def plot_report(episodes: list[dict], rounds: list[dict], report: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_u, ax_q, ax_r) = plt.subplots(3, 1, figsize=(10, 9))
+    offset, shift_step = 0, None
+    colors = {0: "tab:gray", 1: "tab:red", 2: "tab:blue"}
+    for e in episodes:
+        u = np.array(e["uncertainty"])
+        t = offset + np.arange(len(u))
+        ax_u.plot(t, u, lw=0.8, color="tab:purple")
+        src = np.array(e["sources"])
+        for s in (1, 2):
+            mask = src == s
+            ax_u.plot(t[mask], u[mask], ".", ms=2, color=colors[s])
+        if shift_step is None and report["shift_round"] is not None and e["round"] >= report["shift_round"]:
+            shift_step = offset
+        offset += len(u)
+    ax_u.axhline(report["tau"], color="k", ls="--", lw=1, label=f"tau = {report['tau']}")
+    if shift_step is not None:
+        for ax in (ax_u,):
+            ax.axvline(shift_step, color="tab:orange", lw=2, label="expert shift")
+    ax_u.set_xlabel("control step (all episodes)")
+    ax_u.set_ylabel("u_t (interval width)")
+    ax_u.legend(loc="upper left", fontsize=8)
+    ax_u.set_title("uncertainty u_t; dots: labelled steps (red robot asked, blue human stepped in)")
+
+    idx = np.array([e["episode"] for e in episodes])
+    robot = np.array([e["queries_robot"] for e in episodes])
+    human = np.array([e["queries_human"] for e in episodes])
+    ax_q.bar(idx, robot, color="tab:red", label="robot asked")
+    ax_q.bar(idx, human, bottom=robot, color="tab:blue", label="human stepped in")
+    if report["shift_round"] is not None:
+        first = min((e["episode"] for e in episodes if e["round"] >= report["shift_round"]), default=None)
+        if first is not None:
+            ax_q.axvline(first - 0.5, color="tab:orange", lw=2)
+    ax_q.set_xlabel("episode")
+    ax_q.set_ylabel("labelled steps")
+    ax_q.legend(loc="upper left", fontsize=8)
+
+    r = [m["round"] for m in rounds]
+    ax_r.plot(r, [m["success_rate"] for m in rounds], "o-", label="success rate")
+    ax_r.plot(r, [m["coverage"] for m in rounds], "s-", label="coverage (all steps)")
+    ax_r.set_ylim(0, 1.05)
+    ax_r.set_xlabel("round")
+    ax2 = ax_r.twinx()
+    ax2.plot(r, [m["action_error"] for m in rounds], "^--", color="tab:green", label="action error to current expert")
+    ax2.set_ylabel("action error")
+    if report["shift_round"] is not None:
+        ax_r.axvline(report["shift_round"] - 0.5, color="tab:orange", lw=2)
+    lines = ax_r.get_legend_handles_labels()
+    lines2 = ax2.get_legend_handles_labels()
+    ax_r.legend(lines[0] + lines2[0], lines[1] + lines2[1], loc="lower left", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -1,0 +1,157 @@
+"""The ConformalDAgger loop end to end on a small config (tiny ACT, few episodes)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from lerobot_conformal.dagger.config import DaggerConfig, ExpertShift, GateConfig, PolicySource
+from lerobot_conformal.dagger.loop import run_dagger
+from lerobot_conformal.envs.experts import ReachExpert
+from lerobot_conformal.policies.conformal.configuration_conformal import AskRule
+
+
+def small_config(out, **overrides) -> DaggerConfig:
+    from lerobot_conformal.dagger.config import DeploymentConformal
+
+    kwargs = dict(
+        world="conformal_reach",
+        shift=ExpertShift(kind="sudden", before="left", after="right", at_episode=2),
+        policy=PolicySource(demos=8, calibration_demos=2, train_steps=60, chunk_size=5, n_action_steps=1, dim_model=32),
+        conformal=DeploymentConformal(ask=AskRule(rule="hard", tau=0.3)),
+        gate=GateConfig(type="conformal", p_h=0.2, handover_steps=1),
+        rounds=2,
+        episodes_per_round=2,
+        finetune_steps=5,
+        batch_size=8,
+        output_dir=out,
+        seed=3,
+    )
+    kwargs.update(overrides)
+    return DaggerConfig(**kwargs)
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("dagger") / "run"
+    cfg = small_config(out)
+    report = run_dagger(cfg, progress=False)
+    return cfg, report
+
+
+def load_deployment(cfg):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    return LeRobotDataset(cfg.dataset.repo_id, root=cfg.output_dir / "dataset")
+
+
+def test_dataset_has_every_episode_and_the_deployment_features(small_run):
+    cfg, report = small_run
+    dataset = load_deployment(cfg)
+    assert dataset.num_episodes == cfg.total_episodes
+    for key in ("intervention", "policy_action", "interval_lo", "interval_hi", "uncertainty", "query_source",
+                "label_probability", "robot_query_probability", "covered", "episode_success",
+                "observation.state", "observation.environment_state", "action"):  # fmt: skip
+        assert key in dataset.features, key
+    assert dataset.features["intervention"] == {"dtype": "bool", "shape": (1,), "names": None}
+    assert sum(m["steps"] for m in report["rounds"]) == dataset.num_frames
+
+
+def test_interventions_are_exactly_the_labelled_steps_and_p_t_matches_the_gate(small_run):
+    cfg, _ = small_run
+    frames = load_deployment(cfg).hf_dataset.with_format("numpy")
+    intervention = np.asarray(frames["intervention"]).reshape(-1).astype(bool)
+    source = np.asarray(frames["query_source"]).reshape(-1)
+    np.testing.assert_array_equal(intervention, source > 0)
+    u = np.asarray(frames["uncertainty"]).reshape(-1)
+    p_r = np.asarray(frames["robot_query_probability"]).reshape(-1)
+    p_t = np.asarray(frames["label_probability"]).reshape(-1)
+    np.testing.assert_array_equal(p_r, (u > cfg.conformal.ask.tau).astype(np.float32))  # the hard rule
+    np.testing.assert_allclose(p_t, 1 - (1 - p_r) * (1 - cfg.gate.p_h), rtol=1e-6)
+    # A robot query happens only where p_r = 1; a human one only where the robot did not ask.
+    assert np.all(p_r[source == 1] == 1.0) and np.all(p_r[source == 2] == 0.0)
+    # The executed action is the expert's on intervened steps, the policy's elsewhere.
+    action, policy_action = np.asarray(frames["action"]), np.asarray(frames["policy_action"])
+    np.testing.assert_allclose(action[~intervention], policy_action[~intervention], atol=1e-6)
+    assert intervention.any() and (~intervention).any()
+
+
+def test_metrics_report_and_figure(small_run):
+    cfg, report = small_run
+    metrics = json.loads((cfg.output_dir / "metrics.json").read_text())
+    assert metrics["shift_round"] == 1 and len(metrics["rounds"]) == cfg.rounds
+    for m in metrics["rounds"]:
+        for key in ("round", "episodes", "steps", "success_rate", "action_error", "coverage", "mean_width",
+                    "queries_robot", "queries_human", "labels"):  # fmt: skip
+            assert key in m
+        assert m["labels"] == m["queries_robot"] + m["queries_human"]
+    assert (cfg.output_dir / "report.png").stat().st_size > 10_000
+    assert "report.png" in (cfg.output_dir / "report.md").read_text()
+
+
+def test_fine_tuning_changes_weights_and_keeps_the_iqt_state(small_run):
+    cfg, _ = small_run
+    checkpoints = cfg.output_dir / "checkpoints"
+    deployed = load_file(checkpoints / "round_00_deployed" / "model.safetensors")
+    tuned = load_file(checkpoints / "round_00" / "model.safetensors")
+    iqt = [k for k in deployed if k.startswith("iqt_state.")]
+    assert iqt and all(torch.equal(deployed[k], tuned[k]) for k in iqt)
+    assert any(not torch.equal(deployed[k], tuned[k]) for k in deployed if k.startswith("base."))
+    # ... and the trackers did learn during the round (labels arrived).
+    initial = load_file(checkpoints / "initial" / "model.safetensors")
+    assert any(not torch.equal(initial[k], deployed[k]) for k in iqt)
+
+
+def test_resume_after_an_interruption_inside_the_loop(tmp_path, monkeypatch):
+    cfg = small_config(tmp_path / "run", rounds=2, episodes_per_round=2)
+    original = ReachExpert.act
+    calls = {"n": 0}
+
+    def interrupting(self, obs):
+        calls["n"] += 1
+        if calls["n"] == 140:  # in the third deployment episode (demos use their own expert calls)
+            raise KeyboardInterrupt
+        return original(self, obs)
+
+    monkeypatch.setattr(ReachExpert, "act", interrupting)
+    with pytest.raises(KeyboardInterrupt):
+        run_dagger(cfg, progress=False)
+    state = json.loads((cfg.output_dir / "state.json").read_text())
+    done = state["next_episode"]
+    assert 0 < done < cfg.total_episodes
+    assert load_deployment(cfg).num_episodes == done  # finalized, readable, nothing partial
+    monkeypatch.setattr(ReachExpert, "act", original)
+    resumed = small_config(tmp_path / "run", rounds=2, episodes_per_round=2, resume=True)
+    report = run_dagger(resumed, progress=False)
+    assert report["complete"]
+    episodes = [json.loads(line)["episode"] for line in (cfg.output_dir / "episodes.jsonl").read_text().splitlines()]
+    assert episodes == list(range(cfg.total_episodes))  # none lost, none twice
+    assert load_deployment(cfg).num_episodes == cfg.total_episodes
+
+
+def test_bad_settings_fail_before_anything_runs(tmp_path):
+    with pytest.raises(ValueError, match="p_h"):
+        GateConfig(p_h=1.5)
+    with pytest.raises(ValueError, match="tau"):
+        AskRule(tau=-1.0)
+    with pytest.raises(ValueError, match="unknown strategy 'under'"):
+        run_dagger(small_config(tmp_path / "x", shift=ExpertShift(before="under")), progress=False)
+    assert not (tmp_path / "x").exists()
+    with pytest.raises(ValueError, match="gate.type"):
+        GateConfig(type="oracle")
+
+
+@pytest.mark.slow
+def test_conformal_gate_asks_more_after_the_shift_and_adapts(tmp_path):
+    """The behaviour that matters, on the embedded default (about 5 minutes on 2 cores)."""
+    cfg = DaggerConfig(output_dir=tmp_path / "default")
+    report = run_dagger(cfg, progress=False)
+    rounds, s = report["rounds"], report["shift_round"]
+    pre = np.mean([m["query_rate_robot"] for m in rounds[:s]])
+    assert rounds[s]["query_rate_robot"] > pre
+    errors = [m["action_error"] for m in rounds[s:]]
+    assert errors[-1] < errors[0]

@@ -1,0 +1,76 @@
+"""rerun: write an .rrd and read it back with rerun's own reader."""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+import rerun.experimental as rrx
+
+from lerobot_conformal.envs.worlds import get_world
+from lerobot_conformal.intervals import ChunkIntervals, ScoreGroup
+from lerobot_conformal.viz import TubeLogger
+
+
+def read_rrd(path):
+    """{entity path: [(step, {component: value})]} from an .rrd, via rerun's RrdReader."""
+    entries: dict[str, list] = {}
+    for chunk in rrx.RrdReader(str(path)).store().stream():
+        batch: pa.RecordBatch = chunk.to_record_batch()
+        names = batch.schema.names
+        for row in range(batch.num_rows):
+            values = {n: batch.column(n)[row].as_py() for n in names}
+            entries.setdefault(chunk.entity_path, []).append(values)
+    return entries
+
+
+def logged(groups, path, steps=6, horizon=4):
+    world = get_world("conformal_reach")
+    intervals = ChunkIntervals(4, horizon, groups)
+    rng = np.random.default_rng(0)
+    intervals.set_q0(signed=rng.uniform(0.05, 0.3, intervals.signed.shape), norm=rng.uniform(0.05, 0.3, intervals.norm.shape))
+    logger = TubeLogger(world, {g.name: (g.dims, g.kind) for g in groups}, tau=0.2, mode="save", path=path)
+    sent = []
+    for t in range(steps):
+        chunk = rng.uniform(-1, 1, (horizon, 4))
+        interval = intervals.interval(chunk)
+        effector = rng.uniform(-0.2, 0.2, 3)
+        logger.log_step(episode=0, round_index=0, step=t, effector=effector, scene={"goal": np.zeros(3), "pillar": np.array([0, 0, 0.05, 0.1])},
+                        interval=interval, uncertainty=0.1 * t, label=chunk[0] if t % 2 else None, source=t % 3, covered=True)  # fmt: skip
+        sent.append(logger.tube(effector, interval) if logger.position is not None else None)
+    logger.close()
+    return sent
+
+
+def test_tube_boxes_equal_the_logged_intervals(tmp_path):
+    groups = [ScoreGroup("position", [0, 1, 2], "signed"), ScoreGroup("yaw", [3], "signed")]
+    sent = logged(groups, tmp_path / "boxes.rrd")
+    entries = read_rrd(tmp_path / "boxes.rrd")
+    for entity in ("/world/tube", "/world/prediction", "/world/effector", "/world/pillar", "/plots/uncertainty/u", "/plots/action/dim3/hi"):
+        assert entity in entries, entity
+    tube = sorted((row for row in entries["/world/tube"] if row.get("step") is not None), key=lambda r: r["step"])
+    assert [row["step"] for row in tube] == list(range(6))  # one entry per loop step
+    for row, (centers, half_sizes) in zip(tube, sent):
+        assert len(row["Boxes3D:half_sizes"]) == 4  # a box per predicted step of the chunk
+        np.testing.assert_allclose(np.array(row["Boxes3D:half_sizes"]), half_sizes, rtol=1e-6)
+        np.testing.assert_allclose(np.array(row["Boxes3D:centers"]), centers, rtol=1e-6)
+    steps = sorted(r["step"] for r in entries["/plots/uncertainty/u"] if r.get("step") is not None)
+    assert steps == list(range(6))
+
+
+def test_norm_position_group_is_drawn_as_balls(tmp_path):
+    groups = [ScoreGroup("position", [0, 1, 2], "norm"), ScoreGroup("yaw", [3], "signed")]
+    sent = logged(groups, tmp_path / "balls.rrd", steps=3)
+    entries = read_rrd(tmp_path / "balls.rrd")
+    tube = sorted((row for row in entries["/world/tube"] if row.get("step") is not None), key=lambda r: r["step"])
+    assert "Ellipsoids3D:half_sizes" in tube[0]
+    for row, (_, half_sizes) in zip(tube, sent):
+        sizes = np.array(row["Ellipsoids3D:half_sizes"])
+        np.testing.assert_allclose(sizes, half_sizes, rtol=1e-6)
+        np.testing.assert_allclose(sizes[:, 0], sizes[:, 1], rtol=1e-6)  # a ball: equal axes
+
+
+def test_no_position_group_gives_time_series_only(tmp_path):
+    groups = [ScoreGroup(f"dim{d}", [d], "signed") for d in range(4)]
+    logged(groups, tmp_path / "series.rrd", steps=2)
+    entries = read_rrd(tmp_path / "series.rrd")
+    assert "/world/tube" not in entries and "/plots/action/dim0/prediction" in entries
