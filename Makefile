@@ -16,7 +16,7 @@ PYTHON312 ?= $(shell \
 		[ -n "$$c" ] && "$$c" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 12))' 2>/dev/null && echo "$$c" && break; \
 	done)
 
-.PHONY: setup test test-slow demo bench clean
+.PHONY: setup test test-slow demo demo-iqt bench clean
 
 setup: $(STAMP)
 
@@ -35,11 +35,20 @@ test: setup
 test-slow: setup
 	$(PY) -m pytest -q -m slow; rc=$$?; [ $$rc -eq 5 ] && rc=0; exit $$rc
 
+# The main job on the embedded default (conformal_reach, scripted expert, local dataset, a
+# rerun file). A second `make demo` starts a fresh run in the same place.
 demo: setup
-	$(PY) scripts/demo_iqt.py --output_dir outputs/demo
+	rm -rf outputs/demo
+	$(VENV)/bin/lerobot-conformal-dagger --output_dir=outputs/demo --viz=save
+
+demo-iqt: setup
+	$(PY) scripts/demo_iqt.py --output_dir outputs/demo_iqt
 
 bench: setup
 	$(PY) scripts/bench_iqt.py
+	$(PY) scripts/bench_policy.py
+	$(PY) scripts/bench_worlds.py
+	$(PY) scripts/bench_viz.py
 
 clean:
 	rm -rf $(VENV) outputs .pytest_cache

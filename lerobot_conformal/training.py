@@ -69,6 +69,10 @@ def train_policy(
         steps=steps,
         batch_size=batch_size,
         num_workers=num_workers,  # one loader process: batches load while the other core trains
+        # fork, not lerobot's default spawn: no re-import of __main__ in the worker (seconds
+        # per run, and scripts without a main guard would break); our datasets are
+        # state-only or decoded with PyAV, which forks fine.
+        dataloader_multiprocessing_context="fork" if num_workers > 0 else None,
         seed=seed,
         log_freq=log_freq,
         save_freq=steps,

@@ -13,18 +13,17 @@ from __future__ import annotations
 
 import argparse
 import platform
-import re
 import time
 from pathlib import Path
 
 import numpy as np
 
+from benchdocs import write_section  # scripts/ is sys.path[0] when a script runs
 from lerobot_conformal.intervals import ChunkIntervals
 from lerobot_conformal.iqt import IntermittentQuantileTracker
 from lerobot_conformal.streams import compare_on_stream, label_probabilities, plot_tracking, score_stream
 
 ROOT = Path(__file__).resolve().parent.parent
-DOCS = ROOT / "docs" / "benchmarks.md"
 
 
 def time_update_and_interval(shape: tuple[int, ...], calls: int, p: float = 0.5) -> float:
@@ -131,20 +130,8 @@ def main() -> None:
         figure.parent.mkdir(parents=True, exist_ok=True)
         plot_tracking(results, scores, args.alpha, "step change, score-dependent labels (mean p 0.2)", figure)
         lines += ["", "![q_t and trailing coverage](figures/iqt_tracking.png)"]
-        write_section(DOCS, "\n".join(lines))
-        print(f"wrote {DOCS} and {figure}")
+        write_section("bench_iqt", "IQT core (`scripts/bench_iqt.py`)", "\n".join(lines))
 
-
-def write_section(path: Path, body: str, name: str = "bench_iqt", title: str = "IQT core (`scripts/bench_iqt.py`)") -> None:
-    """Replace one script's section of docs/benchmarks.md (between its markers), keeping the rest."""
-    text = path.read_text() if path.exists() else "# Benchmarks\n\nEvery figure here is printed by a script in `scripts/`; rerun it to check.\n"
-    start, end = f"<!-- {name}:start -->", f"<!-- {name}:end -->"
-    section = f"{start}\n## {title}\n\n{body}\n{end}"
-    if start in text:
-        text = re.sub(re.escape(start) + ".*?" + re.escape(end), lambda _: section, text, flags=re.S)
-    else:
-        text = text.rstrip() + "\n\n" + section + "\n"
-    path.write_text(text)
 
 
 if __name__ == "__main__":

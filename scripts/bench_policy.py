@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from benchdocs import write_section  # scripts/ is sys.path[0] when a script runs
 import lerobot_policy_conformal  # noqa: F401
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.act.configuration_act import ACTConfig
@@ -148,13 +149,7 @@ def main() -> None:
     )
     print(body)
     if not args.no_write_docs:
-        import sys
-
-        sys.path.insert(0, str(ROOT / "scripts"))
-        from bench_iqt import write_section
-
-        write_section(ROOT / "docs" / "benchmarks.md", body, name="bench_policy", title="ConformalPolicy overhead (`scripts/bench_policy.py`)")
-        print("wrote docs/benchmarks.md")
+        write_section("bench_policy", "ConformalPolicy overhead (`scripts/bench_policy.py`)", body)
 
 
 if __name__ == "__main__":

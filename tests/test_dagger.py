@@ -11,7 +11,6 @@ from safetensors.torch import load_file
 
 from lerobot_conformal.dagger.config import DaggerConfig, ExpertShift, GateConfig, PolicySource
 from lerobot_conformal.dagger.loop import run_dagger
-from lerobot_conformal.envs.experts import ReachExpert
 from lerobot_conformal.policies.conformal.configuration_conformal import AskRule
 
 
@@ -22,8 +21,8 @@ def small_config(out, **overrides) -> DaggerConfig:
         world="conformal_reach",
         shift=ExpertShift(kind="sudden", before="left", after="right", at_episode=2),
         policy=PolicySource(demos=8, calibration_demos=2, train_steps=60, chunk_size=5, n_action_steps=1, dim_model=32),
-        conformal=DeploymentConformal(ask=AskRule(rule="hard", tau=0.3)),
-        gate=GateConfig(type="conformal", p_h=0.2, handover_steps=1),
+        conformal=DeploymentConformal(ask=AskRule(rule="hard", tau=1.5)),
+        gate=GateConfig(type="conformal", p_h=0.2, handover_steps=1, tau_scale=None),
         rounds=2,
         episodes_per_round=2,
         finetune_steps=5,
@@ -38,7 +37,7 @@ def small_config(out, **overrides) -> DaggerConfig:
 @pytest.fixture(scope="module")
 def small_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("dagger") / "run"
-    cfg = small_config(out)
+    cfg = small_config(out, viz="save")
     report = run_dagger(cfg, progress=False)
     return cfg, report
 
@@ -93,6 +92,16 @@ def test_metrics_report_and_figure(small_run):
     assert "report.png" in (cfg.output_dir / "report.md").read_text()
 
 
+def test_rerun_recording_has_one_entry_per_loop_step(small_run):
+    from test_viz import read_rrd
+
+    cfg, report = small_run
+    entries = read_rrd(cfg.output_dir / "run.rrd")
+    steps = sorted(row["step"] for row in entries["/plots/uncertainty/u"] if row.get("step") is not None)
+    assert steps == list(range(sum(m["steps"] for m in report["rounds"])))
+    assert {row["episode"] for row in entries["/world/tube"] if row.get("episode") is not None} == set(range(cfg.total_episodes))
+
+
 def test_fine_tuning_changes_weights_and_keeps_the_iqt_state(small_run):
     cfg, _ = small_run
     checkpoints = cfg.output_dir / "checkpoints"
@@ -107,24 +116,34 @@ def test_fine_tuning_changes_weights_and_keeps_the_iqt_state(small_run):
 
 
 def test_resume_after_an_interruption_inside_the_loop(tmp_path, monkeypatch):
+    from lerobot_conformal.dagger import loop
+
     cfg = small_config(tmp_path / "run", rounds=2, episodes_per_round=2)
-    original = ReachExpert.act
-    calls = {"n": 0}
+    original_episode = loop.run_episode
 
-    def interrupting(self, obs):
-        calls["n"] += 1
-        if calls["n"] == 140:  # in the third deployment episode (demos use their own expert calls)
-            raise KeyboardInterrupt
-        return original(self, obs)
+    def interrupted_in_episode_two(*args, **kwargs):
+        index, expert = args[8], args[5]
+        if index == 2:  # a Ctrl-C five steps into the third deployment episode
+            calls = {"n": 0}
+            act = expert.act
 
-    monkeypatch.setattr(ReachExpert, "act", interrupting)
+            def act_then_interrupt(obs):
+                calls["n"] += 1
+                if calls["n"] > 5:
+                    raise KeyboardInterrupt
+                return act(obs)
+
+            expert.act = act_then_interrupt
+        return original_episode(*args, **kwargs)
+
+    monkeypatch.setattr(loop, "run_episode", interrupted_in_episode_two)
     with pytest.raises(KeyboardInterrupt):
         run_dagger(cfg, progress=False)
     state = json.loads((cfg.output_dir / "state.json").read_text())
-    done = state["next_episode"]
-    assert 0 < done < cfg.total_episodes
-    assert load_deployment(cfg).num_episodes == done  # finalized, readable, nothing partial
-    monkeypatch.setattr(ReachExpert, "act", original)
+    assert state["next_episode"] == 2
+    assert load_deployment(cfg).num_episodes == 2  # finalized, readable, nothing partial
+    assert "Incomplete" in (cfg.output_dir / "report.md").read_text()
+    monkeypatch.setattr(loop, "run_episode", original_episode)
     resumed = small_config(tmp_path / "run", rounds=2, episodes_per_round=2, resume=True)
     report = run_dagger(resumed, progress=False)
     assert report["complete"]

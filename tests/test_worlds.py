@@ -156,7 +156,7 @@ def test_demos_dataset_reloads_with_the_right_features(tmp_path, images):
     assert result["episodes"] == 3
     dataset = LeRobotDataset("test/demos", root=tmp_path / "demos", video_backend="pyav")
     assert dataset.num_episodes == 3
-    assert dataset.features["observation.state"]["shape"] == (8,)
+    assert dataset.features["observation.state"]["shape"] == (4,)
     assert dataset.features["observation.environment_state"]["shape"] == (8,)
     assert dataset.features["action"]["shape"] == (4,)
     assert ("observation.images.overview" in dataset.features) == images

@@ -49,6 +49,10 @@ class GateConfig:
     type: str = "conformal"  # "conformal" (ConformalDAgger) or "human" (HG-DAgger)
     p_h: float = 0.05  # probability per step that the (simulated) human steps in on their own
     handover_steps: int = 1  # once the expert takes over it keeps control this many steps
+    # Scale-free threshold: tau = tau_scale x u_t of the warm-started intervals (what the
+    # policy's uncertainty is on held-out demos of the strategy it learned). None: use
+    # --conformal.ask.tau as given.
+    tau_scale: float | None = 1.5
 
     def __post_init__(self) -> None:
         if self.type not in GATE_TYPES:
@@ -57,6 +61,8 @@ class GateConfig:
             raise ValueError(f"gate.p_h must be in [0, 1], got {self.p_h}")
         if self.handover_steps < 1:
             raise ValueError(f"gate.handover_steps must be >= 1, got {self.handover_steps}")
+        if self.tau_scale is not None and not self.tau_scale > 0:
+            raise ValueError(f"gate.tau_scale must be > 0 or null, got {self.tau_scale}")
 
 
 # Nested configs carry their defaults as class defaults: draccus builds a nested dataclass

@@ -367,8 +367,14 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.json").write_text(json.dumps(_config_dict(cfg), indent=2, default=str))
         initial = prepare_initial_policy(run)
-        live = run.save_policy(*load_policy(initial, cfg.policy.device), out / "live")
-        state = {"config_world": cfg.world, "next_episode": 0, "finetuned_rounds": [], "live": str(live),
+        policy, pre, post = load_policy(initial, cfg.policy.device)
+        if cfg.gate.tau_scale is not None:
+            # tau relative to the warm start's u_t (horizon steps from 0), then fixed.
+            u0 = policy.intervals.uncertainty_at(0, policy.config.conformal.uncertainty)
+            policy.config.conformal.ask.tau = float(cfg.gate.tau_scale * u0)
+            logger.info("tau = %.4f (gate.tau_scale %.2f x warm-start u_t %.4f)", policy.config.conformal.ask.tau, cfg.gate.tau_scale, u0)
+        live = run.save_policy(policy, pre, post, out / "live")
+        state = {"config_world": cfg.world, "next_episode": 0, "tau": policy.config.conformal.ask.tau, "finetuned_rounds": [], "live": str(live),
                  "demos": [run.demos[0], str(run.demos[1]), run.demos[2]] if run.demos else None, "checkpoints": {}}  # fmt: skip
         run.save_state(state)
 

@@ -54,7 +54,7 @@ def write_report(run, cfg, interrupted: bool = False) -> dict:
         "gate": cfg.gate.type,
         "shift": {"kind": cfg.shift.kind, "before": cfg.shift.before, "after": cfg.shift.after, "at_episode": cfg.shift.at_episode},
         "shift_round": shift_round(cfg),
-        "tau": cfg.conformal.ask.tau,
+        "tau": run.load_state().get("tau", cfg.conformal.ask.tau) if run.state_path.exists() else cfg.conformal.ask.tau,
         "alpha": cfg.conformal.alpha,
         "p_h": cfg.gate.p_h,
         "complete": not interrupted and len(episodes) == cfg.total_episodes,
@@ -69,7 +69,7 @@ def write_report(run, cfg, interrupted: bool = False) -> dict:
         f"# ConformalDAgger run: {cfg.world}, gate `{cfg.gate.type}`",
         "",
         f"Expert shift: {cfg.shift.kind} ({cfg.shift.before} -> {cfg.shift.after} at episode {cfg.shift.at_episode};"
-        f" first shifted round {report['shift_round']}). alpha = {cfg.conformal.alpha}, tau = {cfg.conformal.ask.tau}"
+        f" first shifted round {report['shift_round']}). alpha = {cfg.conformal.alpha}, tau = {report['tau']:.4f}"
         f" ({cfg.conformal.ask.rule}), p_h = {cfg.gate.p_h}, {cfg.episodes_per_round} episodes per round,"
         f" {cfg.finetune_steps} fine-tuning steps between rounds.",
         "",
@@ -108,7 +108,7 @@ def plot_report(episodes: list[dict], rounds: list[dict], report: dict, path: Pa
         if shift_step is None and report["shift_round"] is not None and e["round"] >= report["shift_round"]:
             shift_step = offset
         offset += len(u)
-    ax_u.axhline(report["tau"], color="k", ls="--", lw=1, label=f"tau = {report['tau']}")
+    ax_u.axhline(report["tau"], color="k", ls="--", lw=1, label=f"tau = {report['tau']:.3f}")
     if shift_step is not None:
         for ax in (ax_u,):
             ax.axvline(shift_step, color="tab:orange", lw=2, label="expert shift")

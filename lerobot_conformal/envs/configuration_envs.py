@@ -22,7 +22,7 @@ class ConformalReachEnvConfig(EnvConfig):
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(4,)),
-            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(8,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(4,)),
             "environment_state": PolicyFeature(type=FeatureType.ENV, shape=(8,)),
         }
     )

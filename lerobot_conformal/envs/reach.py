@@ -9,7 +9,8 @@ expert can change its way of doing it (expert shift).
 Action (4,) in [-1, 1]: a position/yaw increment of the servo targets, scaled by
 `max_step` (m) and `max_yaw_step` (rad) per control step; values outside [-1, 1] are clipped
 (the action space's bounds), NaN raises. Observation:
-- agent_pos (8): effector x, y, z, yaw and their velocities;
+- agent_pos (4): effector x, y, z, yaw (no velocities: a cloned policy would copy its
+  previous command from them);
 - environment_state (8): goal x, y, z, yaw; pillar x, y, radius, height;
 - pixels {"overview": (96, 96, 3) uint8} from the overview camera, when
   obs_type="pixels_agent_pos".
@@ -89,7 +90,7 @@ class ConformalReachEnv(gym.Env):
         self._ctrl_high = self.model.actuator_ctrlrange[:, 1].copy()
         self.action_space = spaces.Box(-1.0, 1.0, (4,), dtype=np.float32)
         state = {
-            "agent_pos": spaces.Box(-np.inf, np.inf, (8,), dtype=np.float32),
+            "agent_pos": spaces.Box(-np.inf, np.inf, (4,), dtype=np.float32),
             "environment_state": spaces.Box(-np.inf, np.inf, (8,), dtype=np.float32),
         }
         if obs_type == "pixels_agent_pos":
@@ -184,7 +185,9 @@ class ConformalReachEnv(gym.Env):
 
     def _observation(self) -> dict[str, np.ndarray]:
         obs = {
-            "agent_pos": np.concatenate([self.data.qpos[:4], self.data.qvel[:4]]).astype(np.float32),
+            # The pose only: velocities mostly echo the last command, which invites a cloned
+            # policy to copy its previous action (causal confusion) instead of the task.
+            "agent_pos": self.data.qpos[:4].astype(np.float32),
             "environment_state": np.concatenate([self.goal, self.pillar]).astype(np.float32),
         }
         if self.obs_type == "pixels_agent_pos":

@@ -142,7 +142,7 @@ def _make_pick(images: bool) -> gym.Env:
 _WORLDS = {
     "conformal_reach": dict(
         task="Reach the green pose without touching the red pillar.",
-        fps=10, max_steps=100, strategies=REACH_STRATEGIES, state_dim=8, env_state_dim=8, action_dim=4,
+        fps=10, max_steps=100, strategies=REACH_STRATEGIES, state_dim=4, env_state_dim=8, action_dim=4,
         robot_type="conformal_reach_effector", image_keys=("overview",), _make=_make_reach, _expert=ReachExpert,
         action_low=np.full(4, -1.0), action_high=np.full(4, 1.0), position_scale=0.03,
     ),

@@ -61,6 +61,16 @@ def action_stats_of(postprocessor) -> dict[str, dict[str, np.ndarray]] | None:
     return None
 
 
+def base_policy_class(policy_type: str) -> type[PreTrainedPolicy]:
+    """lerobot's policy class for a base type; a missing extra is named in the error."""
+    try:
+        return get_policy_class(policy_type)
+    except ImportError as error:
+        extra = BASE_EXTRAS.get(policy_type)
+        hint = f"; install it with `pip install 'lerobot[{extra}]'`" if extra else ""
+        raise ImportError(f"the base policy type {policy_type!r} cannot be loaded{hint}: {error}") from error
+
+
 def _buffer_name(key: str) -> str:
     return key.replace(".", "__")
 
@@ -75,12 +85,7 @@ class ConformalPolicy(PreTrainedPolicy):
         super().__init__(config)
         self.config = config
         base_config = config.base
-        try:
-            base_cls = get_policy_class(config.base_type)
-        except ImportError as error:
-            extra = BASE_EXTRAS.get(config.base_type)
-            hint = f"; install it with `pip install 'lerobot[{extra}]'`" if extra else ""
-            raise ImportError(f"the base policy type {config.base_type!r} cannot be loaded{hint}: {error}") from error
+        base_cls = base_policy_class(config.base_type)
         base_kwargs = {k: v for k, v in kwargs.items() if k in ("dataset_meta",)}
         self.base = base_cls(base_config, dataset_stats=dataset_stats, **base_kwargs)
 
@@ -375,13 +380,7 @@ class ConformalPolicy(PreTrainedPolicy):
             raise ValueError(f"{base_path} is already a conformal policy")
         if device is not None:
             base_config.device = device
-        try:
-            base_cls = get_policy_class(base_config.type)
-        except ImportError as error:
-            extra = BASE_EXTRAS.get(base_config.type)
-            hint = f"; install it with `pip install 'lerobot[{extra}]'`" if extra else ""
-            raise ImportError(f"cannot load base policy type {base_config.type!r}{hint}: {error}") from error
-        base = base_cls.from_pretrained(base_path, config=base_config)
+        base = base_policy_class(base_config.type).from_pretrained(base_path, config=base_config)
         preprocessor, postprocessor = make_pre_post_processors(base_config, pretrained_path=str(base_path))
         stats = action_stats_of(postprocessor)
         config = ConformalConfig.from_base(base_config, base_path=str(base_path), conformal=settings or ConformalSettings())
