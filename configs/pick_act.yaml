@@ -12,8 +12,8 @@ policy:
   n_action_steps: 1
 conformal:
   alpha: 0.1
-  lr: 0.05
-gate: {type: conformal, p_h: 0.05, handover_steps: 1}
+  lr: 0.15
+gate: {type: conformal, p_h: 0.1, handover_steps: 1, tau_scale: 2.0}
 rounds: 4
 episodes_per_round: 5
 finetune_steps: 200

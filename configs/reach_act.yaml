@@ -18,15 +18,16 @@ policy:
   dim_model: 64
 conformal:
   alpha: 0.1
-  lr: 0.05
+  lr: 0.15
   score_groups:
     - {name: position, dims: [0, 1, 2], kind: norm}
     - {name: yaw, dims: [3], kind: signed}
   uncertainty: {groups: [position], horizon_steps: 5, reduce: mean}
 gate:
   type: conformal
-  p_h: 0.05
+  p_h: 0.1
   handover_steps: 1
+  tau_scale: 2.0  # tau = 2 x the warm-started u_t
 rounds: 6
 episodes_per_round: 10
 finetune_steps: 200

@@ -47,12 +47,12 @@ class PolicySource:
 @dataclass
 class GateConfig:
     type: str = "conformal"  # "conformal" (ConformalDAgger) or "human" (HG-DAgger)
-    p_h: float = 0.05  # probability per step that the (simulated) human steps in on their own
+    p_h: float = 0.1  # probability per step that the (simulated) human steps in on their own
     handover_steps: int = 1  # once the expert takes over it keeps control this many steps
     # Scale-free threshold: tau = tau_scale x u_t of the warm-started intervals (what the
     # policy's uncertainty is on held-out demos of the strategy it learned). None: use
     # --conformal.ask.tau as given.
-    tau_scale: float | None = 1.5
+    tau_scale: float | None = 2.0
 
     def __post_init__(self) -> None:
         if self.type not in GATE_TYPES:
@@ -83,6 +83,9 @@ class DeploymentConformal(ConformalSettings):
     score_groups: list[ScoreGroup] = field(
         default_factory=lambda: [ScoreGroup("position", [0, 1, 2], "norm"), ScoreGroup("dim3", [3], "signed")]
     )
+    # A faster IQT step than the library default: after a shift the interval must widen and,
+    # once fine-tuning catches up, narrow again within a round or two (runs in docs/dagger.md).
+    lr: float = 0.15
 
 
 @dataclass
