@@ -61,10 +61,24 @@ class TubeLogger:
         self.global_step = 0
         self._covered = 0
         self._steps = 0
+        self._times: list[tuple[int, int, int]] = []
+        self._series: dict[str, list[float]] = {}
+        self._scene_episode: int | None = None
+        self._spatial: list = []
         self.recording.log("plots/uncertainty/tau", rr.SeriesLines(colors=[0, 0, 0], names="tau"), static=True)
         self.recording.log("plots/uncertainty/u", rr.SeriesLines(colors=[128, 0, 160], names="u_t"), static=True)
         self.recording.log("plots/queries/robot", rr.SeriesPoints(colors=[220, 40, 40], names="robot asked"), static=True)
         self.recording.log("plots/queries/human", rr.SeriesPoints(colors=[40, 90, 220], names="human stepped in"), static=True)
+        if self.position is not None:
+            self._log_spatial_styles()
+
+    def _log_spatial_styles(self) -> None:
+        """Styles once, as static components; the per-step geometry comes in flush()."""
+        self.recording.log("world/effector", rr.Points3D.from_fields(radii=0.008, colors=[40, 90, 220]), static=True)
+        self.recording.log("world/prediction", rr.LineStrips3D.from_fields(radii=0.002, colors=[250, 170, 20]), static=True)
+        self.recording.log("world/label", rr.Points3D.from_fields(radii=0.01, colors=[40, 200, 80]), static=True)
+        tube = rr.Ellipsoids3D if self.position is not None and self.position[1] == "norm" else rr.Boxes3D
+        self.recording.log("world/tube", tube.from_fields(colors=[220, 40, 40, 60], fill_mode="solid"), static=True)
 
     @classmethod
     def from_config(cls, cfg, policy, out: Path) -> TubeLogger:
@@ -109,40 +123,36 @@ class TubeLogger:
         rec.set_time("step", sequence=self.global_step)
         rec.set_time("episode", sequence=episode)
         rec.set_time("round", sequence=round_index)
+        self._times.append((self.global_step, episode, round_index))
         self.global_step += 1
         self._steps += 1
         self._covered += bool(covered)
-        rec.log("plots/uncertainty/u", rr.Scalars(float(uncertainty)))
-        rec.log("plots/uncertainty/tau", rr.Scalars(self.tau))
-        rec.log("plots/coverage/running", rr.Scalars(self._covered / self._steps))
-        if source == 1:
-            rec.log("plots/queries/robot", rr.Scalars(1.0))
-        elif source == 2:
-            rec.log("plots/queries/human", rr.Scalars(1.0))
+        # Time series are buffered and sent as columns once per episode (flush()): one
+        # rr.log per scalar per step cost ~0.1 ms each, most of the logging time.
+        series = self._series
+        series.setdefault("plots/uncertainty/u", []).append(float(uncertainty))
+        series.setdefault("plots/uncertainty/tau", []).append(self.tau)
+        series.setdefault("plots/coverage/running", []).append(self._covered / self._steps)
+        for name, flag in (("plots/queries/robot", source == 1), ("plots/queries/human", source == 2)):
+            series.setdefault(name, []).append(1.0 if flag else float("nan"))
         for d in range(interval.prediction.shape[1]):
-            rec.log(f"plots/action/dim{d}/prediction", rr.Scalars(float(interval.prediction[0, d])))
-            rec.log(f"plots/action/dim{d}/lo", rr.Scalars(float(interval.lo[0, d])))
-            rec.log(f"plots/action/dim{d}/hi", rr.Scalars(float(interval.hi[0, d])))
+            series.setdefault(f"plots/action/dim{d}/prediction", []).append(float(interval.prediction[0, d]))
+            series.setdefault(f"plots/action/dim{d}/lo", []).append(float(interval.lo[0, d]))
+            series.setdefault(f"plots/action/dim{d}/hi", []).append(float(interval.hi[0, d]))
         if images:
             for name, image in images.items():
                 rec.log(f"camera/{name}", rr.Image(image))
         if self.position is None or effector is None:
             return
-        for name, value in scene.items():
-            rec.log(f"world/{name}", _scene_archetype(name, value))
-        rec.log("world/effector", rr.Points3D([effector], radii=0.008, colors=[40, 90, 220]))
+        if episode != self._scene_episode:  # the scene is fixed within an episode
+            for name, value in scene.items():
+                rec.log(f"world/{name}", _scene_archetype(name, value))
+            self._scene_episode = episode
+        # Buffered like the time series, sent as columns in flush().
         centers, half_sizes = self.tube(effector, interval)
-        rec.log("world/prediction", rr.LineStrips3D([np.vstack([effector, centers])], colors=[250, 170, 20], radii=0.002))
-        dims, kind = self.position
-        if kind == "norm":
-            rec.log("world/tube", rr.Ellipsoids3D(centers=centers, half_sizes=half_sizes, colors=[220, 40, 40, 60], fill_mode="solid"))
-        else:
-            rec.log("world/tube", rr.Boxes3D(centers=centers, half_sizes=half_sizes, colors=[220, 40, 40, 60], fill_mode="solid"))
-        if label is not None:
-            target = effector + np.asarray(label)[dims] * self.world.position_scale
-            rec.log("world/label", rr.Points3D([target], radii=0.01, colors=[40, 200, 80]))
-        else:
-            rec.log("world/label", rr.Clear(recursive=False))
+        dims, _ = self.position
+        label_point = effector + np.asarray(label)[dims] * self.world.position_scale if label is not None else None
+        self._spatial.append((np.asarray(effector, dtype=np.float64), centers, half_sizes, label_point))
 
     def tube(self, effector: np.ndarray, interval) -> tuple[np.ndarray, np.ndarray]:
         """Centres (the integrated predicted path) and half-sizes (metres) of the tube."""
@@ -153,7 +163,46 @@ class TubeLogger:
         half_sizes = (interval.hi[:, dims] - interval.lo[:, dims]) / 2 * scale
         return centers, half_sizes
 
+    def flush(self) -> None:
+        """Send the buffered time series (called at the end of every episode and on close)."""
+        if not self._times:
+            return
+        steps, episodes, rounds = (np.array(column) for column in zip(*self._times))
+        indexes = [
+            rr.TimeColumn("step", sequence=steps),
+            rr.TimeColumn("episode", sequence=episodes),
+            rr.TimeColumn("round", sequence=rounds),
+        ]
+        for entity, values in self._series.items():
+            self.recording.send_columns(entity, indexes=indexes, columns=rr.Scalars.columns(scalars=np.array(values)))
+        if self._spatial:
+            self._send_spatial(indexes)
+        self._times, self._series, self._spatial = [], {}, []
+
+    def _send_spatial(self, indexes) -> None:
+        effectors = np.stack([e for e, _, _, _ in self._spatial])
+        centers = [c for _, c, _, _ in self._spatial]
+        half_sizes = [h for _, _, h, _ in self._spatial]
+        lengths = [len(c) for c in centers]
+        rec = self.recording
+        rec.send_columns("world/effector", indexes=indexes, columns=rr.Points3D.columns(positions=effectors).partition([1] * len(effectors)))
+        paths = [np.vstack([e, c]) for e, c in zip(effectors, centers)]
+        rec.send_columns("world/prediction", indexes=indexes, columns=rr.LineStrips3D.columns(strips=paths).partition([1] * len(paths)))
+        _, kind = self.position
+        tube = rr.Ellipsoids3D if kind == "norm" else rr.Boxes3D
+        rec.send_columns(
+            "world/tube", indexes=indexes,
+            columns=tube.columns(centers=np.concatenate(centers), half_sizes=np.concatenate(half_sizes)).partition(lengths),
+        )  # fmt: skip
+        labels = [l for _, _, _, l in self._spatial]
+        points = np.array([l for l in labels if l is not None]).reshape(-1, 3)
+        rec.send_columns(
+            "world/label", indexes=indexes,
+            columns=rr.Points3D.columns(positions=points).partition([0 if l is None else 1 for l in labels]),
+        )  # fmt: skip
+
     def close(self) -> None:
+        self.flush()
         self.recording.flush()
         self.recording.disconnect()
 

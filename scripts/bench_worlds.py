@@ -51,7 +51,8 @@ def main() -> None:
     rows = []
     for world in ("conformal_reach", "panda_pick"):
         for images in (False, True):
-            n = args.steps if world == "conformal_reach" else max(args.steps // 5, 100)
+            # gym_hil renders two cameras with software GL: far slower, fewer steps suffice
+            n = args.steps if world == "conformal_reach" else max(args.steps // (20 if images else 5), 50)
             sps = steps_per_second(world, images, n)
             print(f"{world} images={images}: {sps:.0f} steps/s ({n} steps)")
             rows.append(f"| {world} | {'96x96 camera' if world == 'conformal_reach' and images else ('front + wrist cameras' if images else 'state only')} | {sps:.0f} |")

@@ -86,23 +86,20 @@ def tiny_diffusion_config(**overrides):
     return DiffusionConfig(**kwargs)
 
 
-@pytest.fixture(scope="session")
-def tiny_act_checkpoint(synthetic_dataset, tmp_path_factory):
+def _train_tiny(name, config, steps, synthetic_dataset, tmp_path_factory):
     from lerobot_conformal.training import train_policy
 
-    out = tmp_path_factory.mktemp("act") / "run"
     return train_policy(
-        dataset_repo_id=synthetic_dataset["repo_id"], dataset_root=synthetic_dataset["root"], output_dir=out,
-        steps=20, policy=tiny_act_config(), batch_size=8,
+        dataset_repo_id=synthetic_dataset["repo_id"], dataset_root=synthetic_dataset["root"],
+        output_dir=tmp_path_factory.mktemp(name) / "run", steps=steps, policy=config, batch_size=8,
     )  # fmt: skip
+
+
+@pytest.fixture(scope="session")
+def tiny_act_checkpoint(synthetic_dataset, tmp_path_factory):
+    return _train_tiny("act", tiny_act_config(), 20, synthetic_dataset, tmp_path_factory)
 
 
 @pytest.fixture(scope="session")
 def tiny_diffusion_checkpoint(synthetic_dataset, tmp_path_factory):
-    from lerobot_conformal.training import train_policy
-
-    out = tmp_path_factory.mktemp("diffusion") / "run"
-    return train_policy(
-        dataset_repo_id=synthetic_dataset["repo_id"], dataset_root=synthetic_dataset["root"], output_dir=out,
-        steps=10, policy=tiny_diffusion_config(), batch_size=8,
-    )  # fmt: skip
+    return _train_tiny("diffusion", tiny_diffusion_config(), 10, synthetic_dataset, tmp_path_factory)

@@ -170,6 +170,8 @@ def run_episode(
         if terminated or truncated:
             break
     gate.on_episode_end()
+    if viz is not None:
+        viz.flush()
     result.success = world.success(info)
     result.steps = len(result.frames)
     for frame in result.frames:

@@ -127,16 +127,32 @@ class SeedGlobalRandom(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return self.env.reset(seed=seed, options=options)
 
 
+def _fast_offscreen_rendering(env: gym.Env) -> gym.Env:
+    """Shadows off and no multisampling for gym_hil's offscreen cameras: with software GL
+    (EGL on llvmpipe, as on these machines) its default settings render at ~1 step/s."""
+    import mujoco
+
+    inner = env.unwrapped
+    model = inner._model
+    model.light_castshadow[:] = 0
+    model.vis.quality.offsamples = 0
+    if getattr(inner, "_viewer", None) is not None:  # the renderer keeps its framebuffer: rebuild it
+        size = (inner._viewer.height, inner._viewer.width)
+        inner._viewer.close()
+        inner._viewer = mujoco.Renderer(model, height=size[0], width=size[1])
+    return env
+
+
 def _make_pick(images: bool) -> gym.Env:
     import gym_hil  # noqa: F401  (registers gym_hil/*)
 
-    return SeedGlobalRandom(gym.make(
+    return SeedGlobalRandom(_fast_offscreen_rendering(gym.make(
         "gym_hil/PandaPickCube-v0",
         reset_delay_seconds=0.0,
         random_block_position=True,
         image_obs=images,
         render_mode="rgb_array",
-    ))
+    )))
 
 
 _WORLDS = {
