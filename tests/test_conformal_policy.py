@@ -288,3 +288,37 @@ def test_lerobot_train_fine_tunes_inside_the_wrapper(tiny_act_checkpoint, synthe
     assert any(not torch.equal(before[k], after[k]) for k in weight_keys)
     reloaded = ConformalPolicy.from_pretrained(tuned)
     np.testing.assert_array_equal(reloaded.intervals.signed.q, policy.intervals.signed.q)
+
+
+@pytest.mark.parametrize("kind, spread, overrides", [("diffusion", "samples", {}), ("act", "overlap", {"n_action_steps": 1})])
+def test_normalised_scores_give_state_dependent_intervals(kind, spread, overrides, request):
+    checkpoint = request.getfixturevalue(f"tiny_{kind}_checkpoint")
+    settings = ConformalSettings(spread=spread, spread_samples=4, q0=0.5, window=None)
+    policy, pre, _ = wrapped(checkpoint, settings, **overrides)
+    bare, _ = load_bare(checkpoint, **overrides)
+    policy.reset()
+    bare.reset()
+    torch.manual_seed(0)
+    ours = [policy.select_action(pre(obs)) for obs in observations(9, 6)]
+    torch.manual_seed(0)
+    theirs = [bare.select_action(pre(obs)) for obs in observations(9, 6)]
+    assert all(torch.equal(a, b) for a, b in zip(ours, theirs))  # still exactly the base's actions
+    sigma = policy._run.sigma
+    assert sigma.shape == policy._run.chunk[0].shape and np.all(sigma >= settings.spread_floor)
+    assert sigma.max() > settings.spread_floor  # the spread is really measured
+    interval = policy.current_interval()
+    offset = policy._run.last_step - policy._run.chunk_step
+    np.testing.assert_allclose(interval.hi - interval.prediction, 0.5 * sigma[offset:], rtol=1e-9)
+    # The label equal to this step's prediction scores 0 at this horizon: its trackers go down.
+    before = policy.intervals.signed.q[offset].copy()
+    policy.observe(policy.last_prediction[0], 1.0)
+    assert np.all(policy.intervals.signed.q[offset] < before)
+
+
+def test_spread_needs_the_right_base(tiny_act_checkpoint):
+    with pytest.raises(ValueError, match="Diffusion"):
+        wrapped(tiny_act_checkpoint, ConformalSettings(spread="samples"))
+    with pytest.raises(ValueError, match="overlapping chunks"):
+        wrapped(tiny_act_checkpoint, ConformalSettings(spread="overlap"))  # n_action_steps == chunk_size
+    with pytest.raises(ValueError, match="spread"):
+        ConformalSettings(spread="dropout")

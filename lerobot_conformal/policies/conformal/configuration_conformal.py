@@ -22,6 +22,7 @@ from lerobot_conformal.intervals import SCORE_KINDS, ScoreGroup, UncertaintySpec
 from lerobot_conformal.iqt import SCHEDULES
 
 ASK_RULES = ("hard", "soft")
+SPREADS = ("none", "samples", "overlap")
 
 # Which lerobot extra provides each base policy type, for a clear error when it is missing.
 BASE_EXTRAS = {"act": None, "diffusion": "diffusion", "smolvla": "smolvla", "pi0": "pi", "pi05": "pi"}
@@ -63,6 +64,15 @@ class ConformalSettings:
     q0: float = 0.0  # warm start of every tracker (lerobot-conformal-wrap calibrates per tracker)
     uncertainty: UncertaintySpec = field(default_factory=UncertaintySpec)
     ask: AskRule = field(default_factory=AskRule)
+    # Beyond the paper, off by default: normalised scores s / sigma(o_t) with a cheap
+    # state-dependent spread, and intervals pred +- q * sigma. "samples": the std of
+    # `spread_samples` seeded samples of a Diffusion policy, drawn in one batched call;
+    # "overlap": the std of the predictions that overlapping earlier chunks made for the
+    # same future step (ACT with n_action_steps < chunk_size). sigma is floored at
+    # `spread_floor` (real action units).
+    spread: str = "none"
+    spread_samples: int = 8
+    spread_floor: float = 0.01
 
     def __post_init__(self) -> None:
         if not 0 < self.alpha < 1:
@@ -77,6 +87,12 @@ class ConformalSettings:
             raise ValueError(f"conformal.p_min must be in (0, 1], got {self.p_min}")
         if self.horizon is not None and self.horizon < 1:
             raise ValueError(f"conformal.horizon must be >= 1, got {self.horizon}")
+        if self.spread not in SPREADS:
+            raise ValueError(f"conformal.spread must be one of {SPREADS}, got {self.spread!r}")
+        if self.spread_samples < 2:
+            raise ValueError(f"conformal.spread_samples must be >= 2, got {self.spread_samples}")
+        if not self.spread_floor > 0:
+            raise ValueError(f"conformal.spread_floor must be > 0, got {self.spread_floor}")
         # draccus hands nested dicts through when decoding from JSON in some paths.
         self.score_groups = [g if isinstance(g, ScoreGroup) else ScoreGroup(**g) for g in self.score_groups]
         for g in self.score_groups:

@@ -50,6 +50,7 @@ class _EpisodeState:
     chunk: np.ndarray | None = None  # (B, rows, D) real units: the current chunk
     chunk_step: int = 0  # the step its row 0 is for
     recording_step: int | None = None  # set while a base call may predict a chunk
+    sigma: np.ndarray | None = None  # (rows, D) spread of the current chunk (normalised scores)
     cache: dict = field(default_factory=dict)
 
 
@@ -114,6 +115,7 @@ class ConformalPolicy(PreTrainedPolicy):
             self.action_stats.register_buffer(key, torch.full((self.action_dim,), float("nan"), dtype=torch.float64))
         if dataset_stats is not None:
             self.set_action_stats(dataset_stats)
+        self._check_spread()
         self._unnormalizer: UnnormalizerProcessorStep | None = None
         self._run = _EpisodeState()
         self._reset_episode_state()
@@ -141,7 +143,7 @@ class ConformalPolicy(PreTrainedPolicy):
         self.intervals.clear_history()
         run = self._run
         run.step, run.last_step, run.observed_step = 0, None, None
-        run.chunk, run.chunk_step, run.recording_step = None, 0, None
+        run.chunk, run.chunk_step, run.recording_step, run.sigma = None, 0, None, None
         run.cache = {}
 
     @torch.no_grad()
@@ -209,7 +211,63 @@ class ConformalPolicy(PreTrainedPolicy):
             raise ValueError("the base policy predicted non-finite actions; check its checkpoint and inputs")
         run.chunk = real[:, :rows]
         run.chunk_step = run.recording_step
-        self.intervals.record(run.chunk_step, run.chunk[0])
+        run.sigma = self._spread(run.chunk) if self.config.conformal.spread != "none" else None
+        self.intervals.record(run.chunk_step, run.chunk[0], sigma=run.sigma)
+
+    # -------------------------------------------------------- normalised scores
+    def _check_spread(self) -> None:
+        spread, base = self.config.conformal.spread, self.config.base
+        if spread == "samples" and self.config.base_type != "diffusion":
+            raise ValueError("conformal.spread=samples needs a Diffusion base (a stochastic policy to sample)")
+        if spread == "overlap" and not getattr(base, "n_action_steps", 1) < self.config.chunk_length:
+            raise ValueError("conformal.spread=overlap needs overlapping chunks: n_action_steps < chunk_size")
+
+    def _spread(self, chunk: np.ndarray) -> np.ndarray:
+        """sigma (rows, D) for the chunk just predicted (batch element 0), floored."""
+        if chunk.shape[0] != 1:
+            raise ValueError("normalised scores (conformal.spread) take one environment at a time")
+        settings = self.config.conformal
+        if settings.spread == "samples":
+            sigma = self._sample_spread(chunk.shape[1])
+        else:
+            sigma = self._overlap_spread(chunk[0])
+        return np.maximum(sigma, settings.spread_floor)
+
+    @torch.no_grad()
+    def _sample_spread(self, rows: int) -> np.ndarray:
+        """Std of N seeded Diffusion samples from the same observation history, one batched
+        call of the base's sampler (N extra denoising passes, batched)."""
+        n = self.config.conformal.spread_samples
+        queues = self.base._queues
+        history = {k: torch.stack(list(q), dim=1) for k, q in queues.items() if k != ACTION and len(q) > 0}
+        tiled = {k: v.repeat_interleave(n, dim=0) for k, v in history.items()}
+        base = self.config.base
+        generator = torch.Generator().manual_seed(int(self._run.recording_step or 0))
+        noise = torch.randn((n, base.horizon, self.action_dim), generator=generator).to(next(iter(tiled.values())).device)
+        # The sampler's denoising steps draw from torch's global RNG: restore it afterwards,
+        # so the base's own next samples (and so its actions) are exactly as without us.
+        rng_state = torch.get_rng_state()
+        try:
+            samples = self.base.diffusion.generate_actions(tiled, noise=noise)
+        finally:
+            torch.set_rng_state(rng_state)
+        return self.to_real_units(samples)[:, :rows].std(axis=0)
+
+    def _overlap_spread(self, chunk: np.ndarray) -> np.ndarray:
+        """Std, per future step, of this chunk's prediction and those that earlier chunks
+        still covering that step made for it (a single prediction: 0, then the floor)."""
+        history = self.intervals
+        step = self._run.recording_step
+        predictions = [[row] for row in chunk]
+        for slot in range(history.horizon):
+            start = int(history._history_step[slot])
+            if start >= step or start < step - history.horizon:
+                continue
+            for h in range(chunk.shape[0]):
+                j = step + h - start
+                if j < history._history_rows[slot]:
+                    predictions[h].append(history._history_pred[slot, j])
+        return np.stack([np.std(np.stack(p), axis=0) for p in predictions])
 
     # --------------------------------------------------------------- units
     def set_action_stats(self, dataset_stats: dict[str, dict[str, Any]]) -> None:
@@ -272,7 +330,8 @@ class ConformalPolicy(PreTrainedPolicy):
             rows = self._run.chunk[batch_index, offset:]
             if rows.shape[0] == 0:
                 raise ValueError("the current chunk has no tracked row for this step (beyond conformal.horizon)")
-            self._run.cache[key] = self.intervals.interval(rows, offset=offset)
+            sigma = self._run.sigma[offset:] if self._run.sigma is not None else None
+            self._run.cache[key] = self.intervals.interval(rows, sigma=sigma, offset=offset)
         return self._run.cache[key]
 
     @property
@@ -288,9 +347,16 @@ class ConformalPolicy(PreTrainedPolicy):
         """u_t per batch element (B,): widths of the configured groups over the first
         `conformal.uncertainty.horizon_steps` rows from the last step on."""
         if "uncertainty" not in self._run.cache:
+            spec = self.config.conformal.uncertainty
+            if self._run.sigma is not None:  # widths scale with sigma: read them off the interval
+                offset = self._offset
+                stop = offset + spec.horizon_steps
+                interval = self.intervals.interval(self._run.chunk[0, offset:stop], sigma=self._run.sigma[offset:stop], offset=offset)
+                self._run.cache["uncertainty"] = np.array([self.intervals.uncertainty(interval, spec)])
+                return self._run.cache["uncertainty"]
             # Without normalised scores the width does not depend on the prediction, so one
             # value from the quantiles serves every batch element.
-            value = self.intervals.uncertainty_at(self._offset, self.config.conformal.uncertainty)
+            value = self.intervals.uncertainty_at(self._offset, spec)
             self._run.cache["uncertainty"] = np.full(self._run.chunk.shape[0], value)
         return self._run.cache["uncertainty"]
 
