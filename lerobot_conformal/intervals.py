@@ -251,8 +251,8 @@ class ChunkIntervals:
             ball = radius_unit[:, self._norm_dim_group[self._norm_dims]]
             up[:, self._norm_dims] = ball
             down[:, self._norm_dims] = ball
-        up = np.maximum(up * scale, 0.0) if sigma is not None else np.maximum(up, 0.0)
-        down = np.maximum(down * scale, 0.0) if sigma is not None else np.maximum(down, 0.0)
+        up = np.maximum(up, 0.0) * scale  # sigma > 0: clamping before or after scaling is the same
+        down = np.maximum(down, 0.0) * scale
         lo = chunk - down
         hi = chunk + up
         if self.norm_groups:

@@ -20,6 +20,10 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot_conformal.envs.worlds import World
 from lerobot_conformal.lerobot_compat import patch_length_one_episode_stats
 
+# Every dataset our tools write (created or resumed) goes through lerobot's writer, which
+# needs this fix for 1-frame episodes (see lerobot_compat.py): patch it once, here.
+patch_length_one_episode_stats()
+
 
 @dataclass
 class DatasetTarget:
@@ -43,7 +47,6 @@ def create_dataset(
     extra_features: dict[str, dict] | None = None,
 ) -> LeRobotDataset:
     """A new, empty LeRobotDataset at the target's root for this world's frames."""
-    patch_length_one_episode_stats()
     root = target.resolved_root()
     if root.exists():
         raise FileExistsError(f"dataset root {root} already exists; choose another --dataset.root or remove it")

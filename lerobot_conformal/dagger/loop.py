@@ -21,7 +21,6 @@ from __future__ import annotations
 import json
 import logging
 import shutil
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -194,12 +193,12 @@ def intervened_segments(frames: list[dict]) -> list[list[dict]]:
     return segments
 
 
-BASE_KEYS_PREFIX = ("observation.", "action", "task")
+BASE_KEYS = ("action", "task")
 
 
 def base_frame(frame: dict) -> dict:
     """The frame restricted to the world's base features (what the policy trains on)."""
-    return {k: v for k, v in frame.items() if k.startswith(BASE_KEYS_PREFIX) and k not in ("policy_action",)}
+    return {k: v for k, v in frame.items() if k.startswith("observation.") or k in BASE_KEYS}
 
 
 class Run:
@@ -253,9 +252,6 @@ def _open_dataset(world: World, target: DatasetTarget, images: bool, image_shape
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     if resume and target.resolved_root().exists():
-        from lerobot_conformal.lerobot_compat import patch_length_one_episode_stats
-
-        patch_length_one_episode_stats()
         return LeRobotDataset.resume(target.repo_id, root=target.resolved_root())
     return create_dataset(world, target, images, image_shape, extra)
 
@@ -363,6 +359,7 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
         state = run.load_state()
         if state.get("config_world") != cfg.world:
             raise ValueError(f"the run in {out} is for world {state.get('config_world')!r}, not {cfg.world!r}")
+        policy, pre, post = load_policy(Path(state["live"]), cfg.policy.device)
     else:
         if out.exists() and any(out.iterdir()):
             raise FileExistsError(f"output_dir {out} exists and is not empty: pass --resume=true or another --output_dir")
@@ -375,13 +372,12 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
             u0 = policy.intervals.uncertainty_at(0, policy.config.conformal.uncertainty)
             policy.config.conformal.ask.tau = float(cfg.gate.tau_scale * u0)
             logger.info("tau = %.4f (gate.tau_scale %.2f x warm-start u_t %.4f)", policy.config.conformal.ask.tau, cfg.gate.tau_scale, u0)
-        live = run.save_policy(policy, pre, post, out / "live")
-        state = {"config_world": cfg.world, "next_episode": 0, "tau": policy.config.conformal.ask.tau, "finetuned_rounds": [], "live": str(live),
+        run.save_policy(policy, pre, post, out / "live")
+        state = {"config_world": cfg.world, "next_episode": 0, "tau": policy.config.conformal.ask.tau, "finetuned_rounds": [], "live": str(out / "live"),
                  "demos": [run.demos[0], str(run.demos[1]), run.demos[2]] if run.demos else None, "checkpoints": {}}  # fmt: skip
         run.save_state(state)
 
     world = run.world
-    policy, pre, post = load_policy(Path(state["live"]), cfg.policy.device)
     gate = make_gate(cfg.gate.type, policy.config.conformal.ask)
     env = world.make_env(cfg.images)
     expert = world.make_expert(cfg.shift.before)
@@ -413,12 +409,13 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
             bar = tqdm(todo, desc=f"round {r}", unit="ep", disable=not progress)
             for k in bar:
                 result = run_episode(policy, pre, post, world, env, expert, gate, cfg, k, r, viz)
-                frames = result.frames if cfg.record == "all" else [f for s in intervened_segments(result.frames) for f in s]
+                segments = intervened_segments(result.frames)
+                frames = result.frames if cfg.record == "all" else [f for s in segments for f in s]
                 if frames:
                     for frame in frames:
                         deploy.add_frame(dict(frame))  # add_frame pops keys: keep ours whole
                     deploy.save_episode()
-                for segment in intervened_segments(result.frames):
+                for segment in segments:
                     for frame in segment:
                         train.add_frame(base_frame(frame))
                     train.save_episode()

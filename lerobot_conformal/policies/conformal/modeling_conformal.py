@@ -410,9 +410,10 @@ class ConformalPolicy(PreTrainedPolicy):
         self._unnormalizer = None
 
     def _save_pretrained(self, save_directory, state_dict: dict[str, Tensor] | None = None) -> None:
-        self._sync_buffers_from_trackers()
-        if state_dict is not None:
-            state_dict = {**state_dict, **{f"iqt_state.{k}": v for k, v in self.iqt_state.state_dict().items()}}
+        if state_dict is not None:  # a pre-gathered state dict (FSDP): add the current IQT state
+            own = self.state_dict()  # syncs the buffers from the trackers
+            state_dict = {**state_dict, **{k: v for k, v in own.items() if k.startswith("iqt_state.")}}
+        # Otherwise lerobot saves self.state_dict(), which syncs them itself.
         super()._save_pretrained(save_directory, state_dict=state_dict)
 
     def state_dict(self, *args: Any, **kwargs: Any) -> dict[str, Any]:
