@@ -13,7 +13,8 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION
 
 
-def calibration_pairs(policy, preprocessor, repo_id: str, root: str | Path | None, episodes: list[int] | None, batch_size: int = 32):
+def calibration_pairs(policy, preprocessor, repo_id: str, root: str | Path | None, episodes: list[int] | None, batch_size: int = 32,
+                      progress: bool = True):  # fmt: skip
     """For every frame of `episodes`, the chunk the ConformalPolicy's base predicts from that
     frame's observation and the dataset's actions for the same steps (real units).
 
@@ -37,7 +38,7 @@ def calibration_pairs(policy, preprocessor, repo_id: str, root: str | Path | Non
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0)
     predictions, targets, valid = [], [], []
     obs_keys = list(base_config.input_features)
-    for batch in tqdm(loader, desc="calibration", unit="batch"):
+    for batch in tqdm(loader, desc="calibration", unit="batch", disable=not progress):
         target = batch[ACTION][:, start : start + horizon].numpy().astype(np.float64)
         pad = batch[f"{ACTION}_is_pad"][:, start : start + horizon].numpy()
         observation = {k: batch[k] for k in obs_keys}

@@ -189,6 +189,26 @@ class ChunkIntervals:
         (1 - alpha) quantile of each norm score, per horizon step, with the finite-sample
         correction ceil((n + 1)(1 - a)) / n. Returns the q0 arrays.
         """
+        residual, valid = self._calibration_residuals(predictions, targets, valid)
+        q_signed, q_norm = self._conformal_quantiles(residual, valid)
+        self.set_q0(signed=q_signed, norm=q_norm)
+        return {"signed": q_signed, "norm": q_norm}
+
+    def recalibrate(self, predictions: np.ndarray, targets: np.ndarray, valid: np.ndarray | None = None,
+                    min_count: int = 20) -> np.ndarray:  # fmt: skip
+        """Re-warm-start the current quantiles from fresh held-out (prediction, target) pairs,
+        e.g. of a policy just fine-tuned, keeping counters and windows. Like calibrate(), per
+        horizon step, but only the horizons with at least `min_count` valid pairs move (the
+        others keep their q). Returns the (H,) bool mask of the horizons that moved."""
+        residual, valid = self._calibration_residuals(predictions, targets, valid)
+        (q_signed, q_norm), (max_signed, max_norm) = self._conformal_quantiles(residual, valid, with_max=True)
+        moved = valid.sum(axis=0) >= max(int(min_count), 1)
+        self.signed.set_q(q_signed, where=np.broadcast_to(moved[:, None, None], self.signed.shape), window_scale=max_signed)
+        self.norm.set_q(q_norm, where=np.broadcast_to(moved[:, None], self.norm.shape), window_scale=max_norm)
+        return moved
+
+    def _calibration_residuals(self, predictions, targets, valid) -> tuple[np.ndarray, np.ndarray]:
+        """Checked (targets - predictions, valid) of calibration pairs (N, H, D)."""
         predictions = np.asarray(predictions, dtype=np.float64)
         targets = np.asarray(targets, dtype=np.float64)
         expected = (predictions.shape[0], self.horizon, self.action_dim)
@@ -197,19 +217,26 @@ class ChunkIntervals:
         valid = np.ones(expected[:2], dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
         check_finite("calibration predictions", predictions)
         check_finite("calibration targets", targets)
-        residual = targets - predictions
+        return targets - predictions, valid
+
+    def _conformal_quantiles(self, residual: np.ndarray, valid: np.ndarray, with_max: bool = False):
+        """Split-conformal quantiles per tracker from residuals (N, H, D) (0 where no row);
+        with_max: also each tracker's largest |score|, as ((q_signed, q_norm), (max_signed, max_norm))."""
         signed_scores = np.stack([residual[..., self.signed_dims], -residual[..., self.signed_dims]], axis=-1)
         norm_scores = np.sqrt((residual**2) @ self._membership)
-        q_signed = np.zeros(self.signed.shape)
-        q_norm = np.zeros(self.norm.shape)
+        q_signed, q_norm = np.zeros(self.signed.shape), np.zeros(self.norm.shape)
+        max_signed, max_norm = np.zeros(self.signed.shape), np.zeros(self.norm.shape)
         for h in range(self.horizon):
             rows = valid[:, h]
             if rows.sum() == 0:
                 continue
             q_signed[h] = conformal_quantile(signed_scores[rows, h], 1 - self.alpha / 2)
             q_norm[h] = conformal_quantile(norm_scores[rows, h], 1 - self.alpha)
-        self.set_q0(signed=q_signed, norm=q_norm)
-        return {"signed": q_signed, "norm": q_norm}
+            max_signed[h] = np.abs(signed_scores[rows, h]).max(axis=0)
+            max_norm[h] = norm_scores[rows, h].max(axis=0)
+        if with_max:
+            return (q_signed, q_norm), (max_signed, max_norm)
+        return q_signed, q_norm
 
     # ---------------------------------------------------------------- intervals
     def _check_chunk(self, name: str, chunk: np.ndarray) -> np.ndarray:
@@ -266,13 +293,22 @@ class ChunkIntervals:
 
     def contains(self, interval: ChunkInterval, row: int, label: np.ndarray) -> bool:
         """Whether `label` lies in the interval's region at row `row` (box and balls)."""
+        return bool(self.group_contains(interval, row, label).all())
+
+    def group_contains(self, interval: ChunkInterval, row: int, label: np.ndarray) -> np.ndarray:
+        """Per score group (in `group_names` order): whether `label` lies in that group's
+        region at row `row` (a signed group: its box; a norm group: its ball)."""
         label = np.asarray(label, dtype=np.float64)
         pred = interval.prediction[row]
-        sd = self.signed_dims
-        ok = bool(np.all((label[sd] >= interval.lo[row, sd]) & (label[sd] <= interval.hi[row, sd])))
-        for j, g in enumerate(self.norm_groups):
-            ok &= bool(np.linalg.norm(label[g.dims] - pred[g.dims]) <= interval.radius[row, j] + 1e-12)
-        return ok
+        inside = np.empty(len(self.groups), dtype=bool)
+        norm_index = {id(g): j for j, g in enumerate(self.norm_groups)}
+        for k, g in enumerate(self.groups):
+            if g.kind == "signed":
+                inside[k] = bool(np.all((label[g.dims] >= interval.lo[row, g.dims]) & (label[g.dims] <= interval.hi[row, g.dims])))
+            else:
+                radius = interval.radius[row, norm_index[id(g)]]
+                inside[k] = bool(np.linalg.norm(label[g.dims] - pred[g.dims]) <= radius + 1e-12)
+        return inside
 
     def _uncertainty_columns(self, spec: UncertaintySpec) -> list[int]:
         if spec.groups is not None:

@@ -159,6 +159,27 @@ class IntermittentQuantileTracker:
         if reset:
             self.reset()
 
+    def set_q(self, q: np.ndarray, where: np.ndarray | None = None, window_scale: np.ndarray | None = None) -> None:
+        """Move the current quantiles to `q` (only where `where` is True), keeping counters
+        and the warm start. For a re-warm-start when the scores' source changes, e.g. a
+        fine-tuned policy (see ChunkIntervals.recalibrate). With `window_scale`, the step
+        scale's window of those trackers restarts too, holding just that value (the largest
+        fresh score): the old window's scores came from the old source as well."""
+        q_array = np.array(as_exact_shape("q", q, self.shape), dtype=np.float64)
+        mask = np.ones(self.shape, dtype=bool) if where is None else np.asarray(as_exact_shape("where", where, self.shape, dtype=bool))
+        check_finite("q", q_array, where=mask)
+        scale = None
+        if window_scale is not None:
+            scale = np.abs(np.array(as_exact_shape("window_scale", window_scale, self.shape), dtype=np.float64)).reshape(-1)
+            check_finite("window_scale", scale.reshape(self.shape), where=mask)
+        flat = mask.reshape(-1)
+        self._q[flat] = q_array.reshape(-1)[flat]
+        if scale is not None and self.window is not None:
+            self._window_buffer[:, flat] = 0.0
+            self._window_buffer[0, flat] = scale[flat]
+            self._istate[_SLOT, flat] = 1 % self.window
+            self._window_max[flat] = scale[flat]
+
     # ----------------------------------------------------------------- update
     def update(
         self,
