@@ -12,13 +12,69 @@ import contextlib
 import logging
 import sys
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, Sequence
+
+import numpy as np
+import torch
 
 from lerobot.configs import PreTrainedConfig
 from lerobot.configs.default import DatasetConfig
 from lerobot.configs.train import TrainPipelineConfig
+from lerobot.datasets import EpisodeAwareSampler
 
 logger = logging.getLogger(__name__)
+
+
+class WeightedEpisodeSampler(EpisodeAwareSampler):
+    """lerobot's EpisodeAwareSampler, but each epoch draws its frames with replacement, a
+    frame's chance proportional to its episode's weight (an epoch keeps the same length).
+
+    lerobot-train has no per-sample weights; `train_policy(episode_weights=...)` swaps this
+    class in for the duration of one call (see `_weighted_sampling`)."""
+
+    episode_weights: np.ndarray | None = None  # set by _weighted_sampling, per dataset episode
+
+    def __init__(self, dataset_from_indices, dataset_to_indices, episode_indices_to_use=None, drop_n_first_frames=0,
+                 drop_n_last_frames=0, **kwargs) -> None:  # fmt: skip
+        super().__init__(dataset_from_indices, dataset_to_indices, episode_indices_to_use, drop_n_first_frames,
+                         drop_n_last_frames, **kwargs)  # fmt: skip
+        weights = self.episode_weights
+        starts = np.asarray(dataset_from_indices, dtype=np.int64) + drop_n_first_frames
+        lengths = np.asarray(dataset_to_indices, dtype=np.int64) - drop_n_last_frames - starts
+        used = np.ones(len(starts), dtype=bool)
+        if episode_indices_to_use is not None:
+            used[:] = False
+            used[np.asarray(episode_indices_to_use, dtype=np.int64)] = True
+        used &= lengths > 0
+        if weights is None or len(weights) != len(starts):
+            raise ValueError(f"episode weights: {None if weights is None else len(weights)} for {len(starts)} episodes")
+        self._frame_weights = torch.from_numpy(np.repeat(np.asarray(weights, dtype=np.float64)[used], lengths[used]))
+
+    def _iter_epoch(self, epoch: int, start: int) -> Iterator[int]:
+        draws = torch.multinomial(self._frame_weights, self._num_frames, replacement=True, generator=self._epoch_generator(epoch))
+        for k in range(start, self._num_frames):
+            yield self._frame_index(int(draws[k]))
+
+
+@contextlib.contextmanager
+def _weighted_sampling(episode_weights: Sequence[float] | None) -> Iterator[None]:
+    """Within the block, lerobot's trainer samples frames by episode weight (None: as usual)."""
+    if episode_weights is None:
+        yield
+        return
+    weights = np.asarray(episode_weights, dtype=np.float64)
+    if weights.ndim != 1 or not np.all(np.isfinite(weights)) or np.any(weights < 0) or not weights.sum() > 0:
+        raise ValueError("episode weights must be finite, >= 0 and not all 0")
+    import lerobot.scripts.lerobot_train as lerobot_train
+
+    original = lerobot_train.EpisodeAwareSampler
+    WeightedEpisodeSampler.episode_weights = weights
+    lerobot_train.EpisodeAwareSampler = WeightedEpisodeSampler
+    try:
+        yield
+    finally:
+        lerobot_train.EpisodeAwareSampler = original
+        WeightedEpisodeSampler.episode_weights = None
 
 
 @contextlib.contextmanager
@@ -46,6 +102,7 @@ def train_policy(
     log_freq: int = 50,
     episodes: list[int] | None = None,
     num_workers: int = 1,
+    episode_weights: Sequence[float] | None = None,
 ) -> Path:
     """Train `policy` (a fresh config) or fine-tune the checkpoint at `pretrained_path` on a
     local LeRobotDataset for `steps` steps; return the final `pretrained_model` directory.
@@ -81,7 +138,7 @@ def train_policy(
     )
     from lerobot.scripts.lerobot_train import train
 
-    with _clean_argv():
+    with _clean_argv(), _weighted_sampling(episode_weights):
         train(cfg)
     final = output_dir / "checkpoints" / "last" / "pretrained_model"
     if not final.exists():
