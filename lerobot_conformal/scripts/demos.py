@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass, field
 
 import draccus
+import numpy as np
 from tqdm import tqdm
 
 from lerobot_conformal.recording import DatasetTarget
@@ -33,6 +34,11 @@ class DemosConfig:
     seed: int = 0
     keep_failures: bool = False
     expert_speed: float | None = None  # conformal_reach only: scales the expert's commands
+    # DART-style noise injection (Laskey et al. 2017): the executed action is the expert's
+    # plus Gaussian noise of this std (action units), the recorded action the expert's own.
+    # The demos then show how to recover from small deviations, the states a learned policy
+    # reaches in closed loop. 0: plain demos.
+    noise: float = 0.0
     dataset: DatasetTarget = field(default_factory=DemosDataset)
 
 
@@ -48,6 +54,10 @@ def record_demos(cfg: DemosConfig, progress: bool = True) -> dict:
     expert = world.make_expert(cfg.strategy, **params)
     if cfg.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {cfg.episodes}")
+    if not cfg.noise >= 0:
+        raise ValueError(f"--noise must be >= 0, got {cfg.noise}")
+    noise_rng = np.random.default_rng([cfg.seed, 7])
+    low, high = world.action_low, world.action_high
     env = world.make_env(cfg.images)
     start = time.perf_counter()
     dataset = create_dataset(world, cfg.dataset, cfg.images, image_shape_of(world, env, cfg.images, cfg.seed))
@@ -65,7 +75,10 @@ def record_demos(cfg: DemosConfig, progress: bool = True) -> dict:
             for _ in range(world.max_steps):
                 action = expert.act(world.expert_observation(env, obs))
                 dataset.add_frame(make_frame(world, env, obs, action, cfg.images))
-                obs, _, terminated, truncated, info = env.step(action)
+                executed = action
+                if cfg.noise > 0:
+                    executed = np.clip(action + noise_rng.normal(0.0, cfg.noise, action.shape), low, high).astype(np.float32)
+                obs, _, terminated, truncated, info = env.step(executed)
                 if terminated or truncated:
                     break
             success = world.success(info)

@@ -149,6 +149,10 @@ class ConformalConfig(PreTrainedConfig):
             return cached[1]
         known = PreTrainedConfig.get_known_choices()
         if self.base_type not in known:
+            import lerobot.policies  # noqa: F401  (registers lerobot's own types when nothing else has)
+
+            known = PreTrainedConfig.get_known_choices()
+        if self.base_type not in known:
             extra = BASE_EXTRAS.get(self.base_type)
             hint = f" (install it with `pip install 'lerobot[{extra}]'`)" if extra else ""
             choices = sorted(set(known) - {"conformal"})
