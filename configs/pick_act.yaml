@@ -6,14 +6,15 @@ shift: {kind: sudden, before: top, after: side, at_episode: 10}
 policy:
   type: act
   demos: 30
+  demo_noise: 0.0  # noise on the gripper command would open and close it at random
   calibration_demos: 5
   train_steps: 800
   chunk_size: 10
   n_action_steps: 1
 conformal:
   alpha: 0.1
-  lr: 0.15
-gate: {type: conformal, p_h: 0.1, handover_steps: 1, tau_scale: 2.0}
+  lr: 0.05
+gate: {type: conformal, p_h: 0.2, handover_steps: 1, tau_scale: 2.0}
 rounds: 4
 episodes_per_round: 5
 finetune_steps: 200

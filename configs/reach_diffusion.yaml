@@ -11,8 +11,8 @@ policy:
   n_action_steps: 8
 conformal:
   alpha: 0.1
-  lr: 0.15
-gate: {type: conformal, p_h: 0.1, handover_steps: 1, tau_scale: 2.0}
+  lr: 0.05
+gate: {type: conformal, p_h: 0.2, handover_steps: 1, tau_scale: 2.0}
 rounds: 6
 episodes_per_round: 10
 finetune_steps: 200

@@ -103,3 +103,38 @@ def tiny_act_checkpoint(synthetic_dataset, tmp_path_factory):
 @pytest.fixture(scope="session")
 def tiny_diffusion_checkpoint(synthetic_dataset, tmp_path_factory):
     return _train_tiny("diffusion", tiny_diffusion_config(), 10, synthetic_dataset, tmp_path_factory)
+
+
+def small_config(out, **overrides):
+    """A deployment run small enough for the tests: tiny ACT, 2 rounds x 2 episodes, a
+    sudden shift at episode 2, 2 autonomous evaluation episodes, recency-weighted fine-tune."""
+    from lerobot_conformal.dagger.config import DaggerConfig, DeploymentConformal, ExpertShift, GateConfig, PolicySource
+    from lerobot_conformal.policies.conformal.configuration_conformal import AskRule
+
+    kwargs = dict(
+        world="conformal_reach",
+        shift=ExpertShift(kind="sudden", before="left", after="right", at_episode=2),
+        policy=PolicySource(demos=8, calibration_demos=2, train_steps=60, chunk_size=5, n_action_steps=1, dim_model=32),
+        conformal=DeploymentConformal(ask=AskRule(rule="hard", tau=1.5)),
+        gate=GateConfig(type="conformal", p_h=0.2, handover_steps=1, tau_scale=None),
+        rounds=2,
+        episodes_per_round=2,
+        finetune_steps=5,
+        finetune_recency=0.5,
+        eval_episodes=2,
+        batch_size=8,
+        output_dir=out,
+        seed=3,
+    )
+    kwargs.update(overrides)
+    return DaggerConfig(**kwargs)
+
+
+@pytest.fixture(scope="session")
+def small_run(tmp_path_factory):
+    from lerobot_conformal.dagger.loop import run_dagger
+
+    out = tmp_path_factory.mktemp("dagger") / "run"
+    cfg = small_config(out, viz="save")
+    report = run_dagger(cfg, progress=False)
+    return cfg, report

@@ -9,37 +9,10 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from lerobot_conformal.dagger.config import DaggerConfig, ExpertShift, GateConfig, PolicySource
+from conftest import small_config
+from lerobot_conformal.dagger.config import DaggerConfig, ExpertShift, GateConfig
 from lerobot_conformal.dagger.loop import run_dagger
 from lerobot_conformal.policies.conformal.configuration_conformal import AskRule
-
-
-def small_config(out, **overrides) -> DaggerConfig:
-    from lerobot_conformal.dagger.config import DeploymentConformal
-
-    kwargs = dict(
-        world="conformal_reach",
-        shift=ExpertShift(kind="sudden", before="left", after="right", at_episode=2),
-        policy=PolicySource(demos=8, calibration_demos=2, train_steps=60, chunk_size=5, n_action_steps=1, dim_model=32),
-        conformal=DeploymentConformal(ask=AskRule(rule="hard", tau=1.5)),
-        gate=GateConfig(type="conformal", p_h=0.2, handover_steps=1, tau_scale=None),
-        rounds=2,
-        episodes_per_round=2,
-        finetune_steps=5,
-        batch_size=8,
-        output_dir=out,
-        seed=3,
-    )
-    kwargs.update(overrides)
-    return DaggerConfig(**kwargs)
-
-
-@pytest.fixture(scope="module")
-def small_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("dagger") / "run"
-    cfg = small_config(out, viz="save")
-    report = run_dagger(cfg, progress=False)
-    return cfg, report
 
 
 def load_deployment(cfg):

@@ -23,9 +23,12 @@ class PolicySource:
 
     path: str | None = None
     type: str = "act"  # base type trained when no path is given
-    demos: int = 50  # expert demos to train it on
+    demos: int = 200  # expert demos to train it on
+    # DART noise injected while recording them (lerobot-conformal-demos --noise): the demos then
+    # show how to recover from small deviations, the states the policy reaches in closed loop.
+    demo_noise: float = 0.3
     calibration_demos: int = 10  # extra held-out demos for the split-conformal warm start (0: none)
-    train_steps: int = 800
+    train_steps: int = 2000
     lr: float = 3e-4  # optimizer lr of a fresh base (lerobot's presets suit their large defaults)
     # Base config overrides for a fresh base (small, CPU-friendly defaults).
     chunk_size: int = 10
@@ -33,6 +36,9 @@ class PolicySource:
     dim_model: int = 64
     horizon: int = 16  # diffusion only
     device: str = "cpu"
+    # Cache the fresh base's demos and checkpoint here, keyed by what determines them, and
+    # reuse them in later runs (benchmarks, sweeps); None: train inside output_dir.
+    cache_dir: str | None = None
 
     def __post_init__(self) -> None:
         if self.type not in BASE_TYPES:
@@ -40,6 +46,8 @@ class PolicySource:
         for name in ("demos", "train_steps", "chunk_size", "n_action_steps", "dim_model"):
             if getattr(self, name) < 1:
                 raise ValueError(f"policy.{name} must be >= 1, got {getattr(self, name)}")
+        if not self.demo_noise >= 0:
+            raise ValueError(f"policy.demo_noise must be >= 0, got {self.demo_noise}")
         if self.calibration_demos < 0:
             raise ValueError(f"policy.calibration_demos must be >= 0, got {self.calibration_demos}")
 
@@ -47,7 +55,7 @@ class PolicySource:
 @dataclass
 class GateConfig:
     type: str = "conformal"  # "conformal" (ConformalDAgger) or "human" (HG-DAgger)
-    p_h: float = 0.1  # probability per step that the (simulated) human steps in on their own
+    p_h: float = 0.2  # probability per step that the (simulated) human steps in on their own (the paper's minimum)
     handover_steps: int = 1  # once the expert takes over it keeps control this many steps
     # Scale-free threshold: tau = tau_scale x u_t of the warm-started intervals (what the
     # policy's uncertainty is on held-out demos of the strategy it learned). None: use
@@ -73,7 +81,7 @@ class ExpertShift(ShiftSchedule):
     kind: str = "sudden"
     before: str = "left"
     after: str = "right"
-    at_episode: int = 20  # round 2 of 10-episode rounds
+    at_episode: int = 40  # round 2 of 20-episode rounds
 
 
 @dataclass
@@ -83,9 +91,10 @@ class DeploymentConformal(ConformalSettings):
     score_groups: list[ScoreGroup] = field(
         default_factory=lambda: [ScoreGroup("position", [0, 1, 2], "norm"), ScoreGroup("dim3", [3], "signed")]
     )
-    # A faster IQT step than the library default: after a shift the interval must widen and,
-    # once fine-tuning catches up, narrow again within a round or two (runs in docs/dagger.md).
-    lr: float = 0.15
+    # The library default: quiet in distribution with p_h = 0.2, a false alarm from one rare
+    # label lasts a few steps, and the interval still widens within the first shifted round
+    # (scripts/bench_asking.py and the runs in docs/dagger.md).
+    lr: float = 0.05
 
 
 @dataclass
@@ -102,9 +111,21 @@ class DaggerConfig:
     conformal: DeploymentConformal = field(default_factory=DeploymentConformal)
     gate: GateConfig = field(default_factory=GateConfig)
     rounds: int = 6
-    episodes_per_round: int = 10
-    finetune_steps: int = 200
+    episodes_per_round: int = 20
+    finetune_steps: int = 400
     batch_size: int = 32
+    # Fine-tuning samples a training episode with weight finetune_recency ** (its age in
+    # rounds; demos are round -1): 1 = uniform over all frames; < 1 favours recent labels.
+    finetune_recency: float = 0.3
+    # Every round(1 / x)-th labelled segment of a round is held out of that round's fine-tune
+    # and re-warm-starts the trackers of the fine-tuned policy (split conformal on fresh data;
+    # horizons with fewer than recalibration_min_pairs pairs keep their q). 0: off (the IQT
+    # state carries over unchanged, as in the paper).
+    recalibration_holdout: float = 0.2
+    recalibration_min_pairs: int = 20
+    # Gate-off evaluation episodes (fixed seeds, the same every round) of the initial policy
+    # and after every fine-tune, scored against the expert of the round; 0: none.
+    eval_episodes: int = 10
     dataset: DeploymentDataset = field(default_factory=DeploymentDataset)
     record: str = "all"  # "all" frames, or only the "intervened" segments
     output_dir: Path = Path("outputs/dagger")
@@ -119,8 +140,21 @@ class DaggerConfig:
             raise ValueError(f"rounds and episodes_per_round must be >= 1, got {self.rounds}, {self.episodes_per_round}")
         if self.finetune_steps < 0:
             raise ValueError(f"finetune_steps must be >= 0, got {self.finetune_steps}")
+        if not 0 < self.finetune_recency <= 1:
+            raise ValueError(f"finetune_recency must be in (0, 1], got {self.finetune_recency}")
+        if not 0 <= self.recalibration_holdout <= 0.5:
+            raise ValueError(f"recalibration_holdout must be in [0, 0.5], got {self.recalibration_holdout}")
+        if self.recalibration_min_pairs < 1:
+            raise ValueError(f"recalibration_min_pairs must be >= 1, got {self.recalibration_min_pairs}")
+        if self.eval_episodes < 0:
+            raise ValueError(f"eval_episodes must be >= 0, got {self.eval_episodes}")
         if self.record not in RECORD_MODES:
             raise ValueError(f"record must be one of {RECORD_MODES}, got {self.record!r}")
+        if self.gate.tau_scale is not None and self.policy.path is None and self.policy.calibration_demos == 0:
+            raise ValueError(
+                "gate.tau_scale sets tau relative to the split-conformal warm start, which needs held-out demos: "
+                "keep --policy.calibration_demos > 0, or give the threshold: --gate.tau_scale=null --conformal.ask.tau=<width>"
+            )
         if self.viz not in ("none", "save", "spawn", "connect"):
             raise ValueError(f"viz must be one of none, save, spawn, connect; got {self.viz!r}")
         if self.viz == "connect" and not self.display_ip:
@@ -130,3 +164,14 @@ class DaggerConfig:
     @property
     def total_episodes(self) -> int:
         return self.rounds * self.episodes_per_round
+
+    def regime(self, round_index: int) -> tuple[str, tuple[float, float]]:
+        """The expert strategy and scene layout a round is scored against: those of its
+        first episode (round == rounds: the last episode's, for the final evaluation); a
+        gradual drift counts as shifted once the new strategy is at least as likely."""
+        episode = min(round_index * self.episodes_per_round, self.total_episodes - 1)
+        if round_index >= self.rounds:
+            episode = self.total_episodes - 1
+        shift = self.shift
+        strategy = shift.after if shift.probability_after(episode) >= 0.5 else shift.before
+        return strategy, shift.layout_offset_for(episode)

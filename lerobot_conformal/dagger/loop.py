@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from lerobot_conformal.dagger.autonomy import AutonomyEvaluator
 from lerobot_conformal.dagger.config import DaggerConfig
 from lerobot_conformal.dagger.gates import Gate, StepContext, make_gate
 from lerobot_conformal.envs.worlds import World, get_world
@@ -71,6 +72,26 @@ class EpisodeResult:
     covered: list[bool] = field(repr=False)
     width: list[float] = field(repr=False)
     sources: list[int] = field(repr=False)
+    group_names: list[str] = field(default_factory=list, repr=False)
+    group_covered: list[np.ndarray] = field(default_factory=list, repr=False)  # per step: (n_groups,) bool
+    label_probability: list[float] = field(default_factory=list, repr=False)  # per step: p_t
+
+    def group_coverage(self) -> dict[str, dict[str, float]]:
+        """Per score group, the sums a round's coverage figures are made of: all-step hits
+        (the truth, known in simulation), hits among labelled steps, and sum of misses / p_t
+        over labelled steps (its mean over all steps estimates all-step miscoverage without
+        bias: what a real robot can report)."""
+        covered = np.array(self.group_covered, dtype=bool).reshape(len(self.sources), len(self.group_names))
+        labelled = np.array(self.sources) > 0
+        p = np.array(self.label_probability, dtype=np.float64)
+        return {
+            name: {
+                "hits": int(covered[:, k].sum()),
+                "labelled_hits": int(covered[labelled, k].sum()),
+                "weighted_misses": float(np.sum(~covered[labelled, k] / p[labelled])),
+            }
+            for k, name in enumerate(self.group_names)
+        }
 
     def summary(self, round_index: int) -> dict[str, Any]:
         sources = np.array(self.sources)
@@ -87,6 +108,7 @@ class EpisodeResult:
             "action_error": float(np.mean(self.action_error)),
             "coverage": float(np.mean(self.covered)),
             "mean_width": float(np.mean(self.width)),
+            "group_coverage": self.group_coverage(),
             "uncertainty": [round(u, 5) for u in self.uncertainty],
             "sources": self.sources,
         }
@@ -105,11 +127,15 @@ def run_episode(
     p_h = cfg.gate.p_h
     p_floor = policy.config.conformal.p_min
     handover_left, control, was_labelled = 0, SOURCE_NONE, False
-    result = EpisodeResult(index, expert.strategy, seed, False, 0, [], [], [], [], [], [])
+    result = EpisodeResult(index, expert.strategy, seed, False, 0, [], [], [], [], [], [], policy.intervals.group_names)
     info: dict = {}
     for t in range(world.max_steps):
         observation = observation_frame(world, env, obs, cfg.images)
         batch = preprocessor(policy_batch(observation))
+        if was_labelled:
+            # The expert acted last step: whatever the base had queued was planned before
+            # it took over. Plan from the state the expert left, before the robot may act.
+            policy.replan()
         with torch.no_grad():
             robot_action = postprocessor(policy.select_action(batch))[0].cpu().numpy().astype(np.float64)
         interval = policy.current_interval()
@@ -129,20 +155,21 @@ def run_episode(
             if source != SOURCE_NONE:
                 control, handover_left = source, cfg.gate.handover_steps - 1
         labelled = source != SOURCE_NONE
-        covered = policy.intervals.contains(interval, 0, expert_action)
+        group_covered = policy.intervals.group_contains(interval, 0, expert_action)
+        covered = bool(group_covered.all())
         if labelled:
             executed = expert_action
             policy.observe(expert_action, p_t)
             gate.on_label(ctx, expert_action)
         else:
-            if was_labelled:
-                policy.replan()  # control comes back: plan from the state the expert left
             executed = robot_action
             policy.observe(None, max(p_t, p_floor))  # a step with no label still counts
         was_labelled = labelled
         result.uncertainty.append(u)
         result.action_error.append(float(np.linalg.norm(robot_action - expert_action)))
-        result.covered.append(bool(covered))
+        result.covered.append(covered)
+        result.group_covered.append(group_covered)
+        result.label_probability.append(p_t)
         result.width.append(float(np.mean(hi - lo)))
         result.sources.append(int(source))
         extra = {
@@ -303,18 +330,31 @@ def prepare_initial_policy(run: Run) -> Path:
         else:
             wrap_checkpoint(WrapConfig(policy=PolicyPath(source.path), output_dir=initial, conformal=cfg.conformal, device=source.device))
         return initial
-    demos_target = DatasetTarget(repo_id=f"{cfg.dataset.repo_id}_demos", root=str(out / "demos"))
     n_train, n_calib = source.demos, source.calibration_demos
-    record_demos(DemosConfig(
-        world=cfg.world, strategy=cfg.shift.before, episodes=n_train + n_calib, images=cfg.images,
-        seed=10_000_000 + cfg.seed, dataset=demos_target,
-    ))  # fmt: skip
+    base_config = fresh_base_config(source)
+    cache = base_cache_dir(cfg, base_config)
+    home = cache if cache is not None else out
+    demos_target = DatasetTarget(repo_id=f"{cfg.dataset.repo_id}_demos", root=str(home / "demos"))
+    if cache is not None and (cache / "base").is_dir():
+        logger.info("base policy and demos from the cache %s", cache)
+        checkpoint = cache / "base"
+    else:
+        shutil.rmtree(home / "demos", ignore_errors=True)  # a cache entry left half-made
+        record_demos(DemosConfig(
+            world=cfg.world, strategy=cfg.shift.before, episodes=n_train + n_calib, images=cfg.images,
+            seed=10_000_000 + cfg.seed, noise=source.demo_noise, dataset=demos_target,
+        ))  # fmt: skip
+        checkpoint = train_policy(
+            dataset_repo_id=demos_target.repo_id, dataset_root=demos_target.resolved_root(),
+            output_dir=_fresh(home / "train_base"), steps=source.train_steps, policy=base_config,
+            batch_size=cfg.batch_size, seed=cfg.seed, episodes=list(range(n_train)),
+        )  # fmt: skip
+        if cache is not None:  # the directory's presence marks the entry complete
+            shutil.copytree(checkpoint, cache / "base.tmp", dirs_exist_ok=True)
+            (cache / "base.tmp").rename(cache / "base")
+            shutil.rmtree(home / "train_base", ignore_errors=True)
+            checkpoint = cache / "base"
     run.demos = (demos_target.repo_id, demos_target.resolved_root(), list(range(n_train)))
-    checkpoint = train_policy(
-        dataset_repo_id=demos_target.repo_id, dataset_root=demos_target.resolved_root(), output_dir=out / "train" / "base",
-        steps=source.train_steps, policy=fresh_base_config(source), batch_size=cfg.batch_size, seed=cfg.seed,
-        episodes=list(range(n_train)),
-    )  # fmt: skip
     calibration = CalibrationSource()
     if n_calib:
         calibration = CalibrationSource(demos_target.repo_id, str(demos_target.resolved_root()), list(range(n_train, n_train + n_calib)))
@@ -325,25 +365,56 @@ def prepare_initial_policy(run: Run) -> Path:
     return initial
 
 
+def base_cache_dir(cfg: DaggerConfig, base_config) -> Path | None:
+    """Where a fresh base (its demos and trained checkpoint) is cached across runs, keyed by
+    everything that determines it (--policy.cache_dir; None: no cache). Runs that differ
+    only in the gate, IQT or deployment settings then start from the very same base."""
+    if not cfg.policy.cache_dir:
+        return None
+    import hashlib
+
+    import draccus
+
+    key = {
+        "world": cfg.world, "strategy": cfg.shift.before, "images": cfg.images, "seed": cfg.seed,
+        "demos": cfg.policy.demos, "calibration_demos": cfg.policy.calibration_demos, "demo_noise": cfg.policy.demo_noise,
+        "train_steps": cfg.policy.train_steps, "batch_size": cfg.batch_size, "base": draccus.encode(base_config),
+    }  # fmt: skip
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    path = Path(cfg.policy.cache_dir) / f"{cfg.world}_{cfg.policy.type}_{digest}"
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "key.json").write_text(json.dumps(key, indent=2, sort_keys=True, default=str))
+    return path
+
+
 def fresh_base_config(source) -> Any:
-    """A small ACT or Diffusion config for training a base on the demos (CPU-friendly)."""
+    """A small ACT or Diffusion config for training a base on the demos (CPU-friendly).
+
+    Unlike lerobot's defaults, observation.environment_state (feature type ENV) is
+    normalised too, as the state is: lerobot's ACT/Diffusion mappings leave it raw, and the
+    scene's few-cm variations (goal, pillar) then barely reach the network."""
     if source.type == "act":
         from lerobot.policies.act.configuration_act import ACTConfig
 
-        return ACTConfig(
+        return _with_env_normalised(ACTConfig(
             chunk_size=source.chunk_size, n_action_steps=source.n_action_steps, dim_model=source.dim_model,
             n_heads=4, dim_feedforward=4 * source.dim_model, n_encoder_layers=2, n_decoder_layers=1,
             use_vae=False, device=source.device, push_to_hub=False,
             # ACT's preset lr (1e-5) is for its 50M-parameter default; this one is ~0.2M.
             optimizer_lr=source.lr, optimizer_lr_backbone=source.lr,
-        )  # fmt: skip
+        ))  # fmt: skip
     from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 
-    return DiffusionConfig(
+    return _with_env_normalised(DiffusionConfig(
         n_obs_steps=2, horizon=source.horizon, n_action_steps=source.n_action_steps, down_dims=(64, 128),
         kernel_size=3, n_groups=8, diffusion_step_embed_dim=64, num_train_timesteps=50, num_inference_steps=10,
         optimizer_lr=source.lr, device=source.device, push_to_hub=False,
-    )  # fmt: skip
+    ))  # fmt: skip
+
+
+def _with_env_normalised(config):
+    config.normalization_mapping = {**config.normalization_mapping, "ENV": config.normalization_mapping["STATE"]}
+    return config
 
 
 def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
@@ -370,6 +441,13 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
         if cfg.gate.tau_scale is not None:
             # tau relative to the warm start's u_t (horizon steps from 0), then fixed.
             u0 = policy.intervals.uncertainty_at(0, policy.config.conformal.uncertainty)
+            if not u0 > 0:
+                raise ValueError(
+                    f"gate.tau_scale={cfg.gate.tau_scale} sets tau relative to the warm-started interval width, but "
+                    f"the policy has none (u_t = {u0}: no split-conformal calibration). Keep --policy.calibration_demos "
+                    "> 0 for a fresh base, wrap a checkpoint with `lerobot-conformal-wrap --calibration.repo_id=...`, "
+                    "or give the threshold directly: --gate.tau_scale=null --conformal.ask.tau=<width>"
+                )
             policy.config.conformal.ask.tau = float(cfg.gate.tau_scale * u0)
             logger.info("tau = %.4f (gate.tau_scale %.2f x warm-start u_t %.4f)", policy.config.conformal.ask.tau, cfg.gate.tau_scale, u0)
         run.save_policy(policy, pre, post, out / "live")
@@ -393,7 +471,21 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
     train = _open_dataset(world, train_target, cfg.images, image_shape, None, resume_datasets)
     if not train_exists and state.get("demos"):
         repo, root, episodes = state["demos"]
-        copy_demos(repo, Path(root), episodes, train)
+        state["train_rounds"] = [-1] * copy_demos(repo, Path(root), episodes, train)
+        run.save_state(state)
+    evaluator = AutonomyEvaluator(world, env, cfg.eval_episodes, cfg.seed, cfg.images)
+    autonomy = state.setdefault("autonomous", {})
+
+    def evaluate_autonomy(round_index: int, policy, pre, post) -> None:
+        """Gate-off episodes of the policy deployed in `round_index` (rounds: the final one)."""
+        key = str(round_index)
+        if cfg.eval_episodes and key not in autonomy:
+            strategy, layout = cfg.regime(round_index)
+            autonomy[key] = evaluator.evaluate(policy, pre, post, strategy, layout)
+            logger.info("autonomous, policy of round %s: %s", key, autonomy[key])
+
+    evaluate_autonomy(0, policy, pre, post)
+    run.save_state(state)
     viz = None
     if cfg.viz != "none":
         from lerobot_conformal.viz import TubeLogger
@@ -419,6 +511,16 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
                     for frame in segment:
                         train.add_frame(base_frame(frame))
                     train.save_episode()
+                for _ in segments:
+                    # Every k-th labelled segment of a round is held out of that round's
+                    # fine-tune, to re-warm-start the trackers for the fine-tuned policy.
+                    rounds_so_far = state.setdefault("train_rounds", [])
+                    rounds_so_far.append(r)
+                    heldout = state.setdefault("heldout", {}).setdefault(str(r), [])
+                    count = state.setdefault("segments", {}).get(str(r), 0) + 1
+                    state["segments"][str(r)] = count
+                    if cfg.recalibration_holdout > 0 and count % round(1 / cfg.recalibration_holdout) == 0:
+                        heldout.append(len(rounds_so_far) - 1)
                 summary = result.summary(r)
                 with run.episodes_path.open("a") as f:
                     f.write(json.dumps(summary) + "\n")
@@ -435,10 +537,13 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
                     dataset_repo_id=train_target.repo_id, dataset_root=train_target.resolved_root(),
                     output_dir=_fresh(out / "train" / f"round_{r:02d}"), steps=cfg.finetune_steps,
                     pretrained_path=deployed, batch_size=cfg.batch_size, seed=cfg.seed + r,
+                    episode_weights=finetune_weights(state, train.meta.total_episodes, r, cfg.finetune_recency),
                 )  # fmt: skip
                 policy, pre, post = load_policy(checkpoint, cfg.policy.device)
+                recalibrate_after_finetune(policy, pre, train_target, state.get("heldout", {}).get(str(r), []), r, cfg)
                 run.save_policy(policy, pre, post, out / "live")
             round_checkpoint = run.save_policy(policy, pre, post, out / "checkpoints" / f"round_{r:02d}")
+            evaluate_autonomy(r + 1, policy, pre, post)
             state["checkpoints"][str(r)] = str(round_checkpoint)
             state["finetuned_rounds"].append(r)
             run.save_state(state)
@@ -458,6 +563,52 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
 
     push(deploy, deploy_target)
     return report
+
+
+def finetune_weights(state: dict, episodes: int, current_round: int, recency: float) -> np.ndarray | None:
+    """The fine-tune's episode weights: recency_weights, with this round's held-out segments
+    at 0 (they calibrate the result); None when every weight is 1 (lerobot's own sampler)."""
+    weights = recency_weights(state.get("train_rounds", []), episodes, current_round, recency)
+    heldout = [i for i in state.get("heldout", {}).get(str(current_round), []) if i < episodes]
+    if not heldout:
+        return weights
+    weights = np.ones(episodes) if weights is None else weights
+    weights[heldout] = 0.0
+    return weights
+
+
+def recalibrate_after_finetune(policy, preprocessor, train_target: DatasetTarget, heldout: list[int], round_index: int,
+                               cfg: DaggerConfig) -> None:  # fmt: skip
+    """Re-warm-start the trackers of a just fine-tuned policy from its residuals on the round's
+    held-out labelled segments (split conformal on fresh data). The quantiles the trackers
+    hold were learned on the policy before the fine-tune; without this the robot keeps asking
+    for as long as they take to walk down, however much the fine-tune improved it."""
+    if not heldout:
+        return
+    from lerobot_conformal.calibration import calibration_pairs
+
+    predictions, targets, valid = calibration_pairs(
+        policy, preprocessor, train_target.repo_id, str(train_target.resolved_root()), heldout, cfg.batch_size, progress=False
+    )
+    moved = policy.intervals.recalibrate(predictions, targets, valid, min_count=cfg.recalibration_min_pairs)
+    logger.info("round %d: trackers of %d/%d horizon steps re-warm-started from %d held-out frames",
+                round_index, int(moved.sum()), moved.size, predictions.shape[0])  # fmt: skip
+
+
+def recency_weights(train_rounds: list[int], episodes: int, current_round: int, recency: float) -> np.ndarray | None:
+    """Sampling weight of every training episode for the fine-tune after `current_round`:
+    recency ** age in rounds (demos count as round -1); None when recency = 1 (uniform).
+
+    After an expert shift the demos and early corrections show the old way of doing the task
+    and contradict the new labels; weighing by age lets the recent corrections win."""
+    if recency == 1.0:
+        return None
+    rounds = list(train_rounds)[:episodes]
+    if len(rounds) < episodes:  # episodes saved but not yet in state.json (an interrupted run)
+        logger.warning("%d training episodes have no recorded round; counting them as round %d", episodes - len(rounds), current_round)
+        rounds += [current_round] * (episodes - len(rounds))
+    age = current_round - np.asarray(rounds, dtype=np.float64)
+    return np.power(recency, age)
 
 
 def _fresh(path: Path) -> Path:

@@ -35,9 +35,30 @@ def round_metrics(episodes: list[dict], rounds: int) -> list[dict[str, Any]]:
                 "labels": int(sum(e["labels"] for e in eps)),
                 "query_rate_robot": float(sum(e["queries_robot"] for e in eps) / steps.sum()),
                 "strategies": sorted({e["strategy"] for e in eps}),
+                "group_coverage": group_coverage(eps),
             }
         )
     return metrics
+
+
+def group_coverage(episodes: list[dict]) -> dict[str, dict[str, float | None]]:
+    """Per score group over the episodes: `all_steps` (the truth, simulation only),
+    `labelled` (among labelled steps) and `weighted` (1 - sum(miss / p_t) / steps over the
+    labelled steps: an unbiased estimate of all_steps from what a real robot sees)."""
+    eps = [e for e in episodes if "group_coverage" in e]
+    if not eps:
+        return {}
+    steps = sum(e["steps"] for e in eps)
+    labels = sum(e["labels"] for e in eps)
+    out = {}
+    for name in eps[0]["group_coverage"]:
+        total = {k: sum(e["group_coverage"][name][k] for e in eps) for k in ("hits", "labelled_hits", "weighted_misses")}
+        out[name] = {
+            "all_steps": total["hits"] / steps,
+            "labelled": total["labelled_hits"] / labels if labels else None,
+            "weighted": 1.0 - total["weighted_misses"] / steps,
+        }
+    return out
 
 
 def shift_round(cfg) -> int | None:
@@ -49,16 +70,23 @@ def shift_round(cfg) -> int | None:
 def write_report(run, cfg, interrupted: bool = False) -> dict:
     episodes = run.episode_summaries()
     rounds = round_metrics(episodes, cfg.rounds)
+    state = run.load_state() if run.state_path.exists() else {}
+    autonomy = state.get("autonomous", {})
+    for m in rounds:
+        if str(m["round"]) in autonomy:
+            m["autonomous"] = autonomy[str(m["round"])]
     report = {
         "world": cfg.world,
         "gate": cfg.gate.type,
         "shift": {"kind": cfg.shift.kind, "before": cfg.shift.before, "after": cfg.shift.after, "at_episode": cfg.shift.at_episode},
         "shift_round": shift_round(cfg),
-        "tau": run.load_state().get("tau", cfg.conformal.ask.tau) if run.state_path.exists() else cfg.conformal.ask.tau,
+        "tau": state.get("tau", cfg.conformal.ask.tau),
         "alpha": cfg.conformal.alpha,
         "p_h": cfg.gate.p_h,
         "complete": not interrupted and len(episodes) == cfg.total_episodes,
         "rounds": rounds,
+        "final_autonomous": autonomy.get(str(cfg.rounds)),
+        "group_coverage": group_coverage(episodes),  # over the whole run
     }
     out = run.out
     (out / "metrics.json").write_text(json.dumps(report, indent=2))
@@ -81,6 +109,32 @@ def write_report(run, cfg, interrupted: bool = False) -> dict:
             f"| {m['round']} | {m['success_rate']:.2f} | {m['action_error']:.4f} | {m['coverage']:.3f} | {m['mean_width']:.4f} | "
             f"{m['queries_robot']} | {m['queries_human']} | {m['labels']} | {', '.join(m['strategies'])} |"
         )
+    if report["group_coverage"]:
+        lines += [
+            "",
+            f"Coverage per score group over the run (target {1 - cfg.conformal.alpha:.2f}): all steps (known in simulation"
+            " only), labelled steps, and the 1/p_t-weighted all-step estimate from the labels (what a real robot can report):",
+            "",
+            "| group | all steps | labelled steps | 1/p-weighted estimate |",
+            "| --- | --- | --- | --- |",
+        ]
+        for name, c in report["group_coverage"].items():
+            labelled = "-" if c["labelled"] is None else f"{c['labelled']:.3f}"
+            lines.append(f"| {name} | {c['all_steps']:.3f} | {labelled} | {c['weighted']:.3f} |")
+    evaluated = [(str(m["round"]), m["autonomous"]) for m in rounds if m.get("autonomous")]
+    if report["final_autonomous"]:
+        evaluated.append(("final", report["final_autonomous"]))
+    if evaluated:
+        lines += [
+            "",
+            f"Autonomous (gate off, the same {cfg.eval_episodes} episode starts each time, scored against the expert of"
+            " the round; `round` = the policy deployed in it, `final` = after the last fine-tune):",
+            "",
+            "| policy of round | expert | success | follows its strategy | action error |",
+            "| --- | --- | --- | --- | --- |",
+        ]
+        for name, a in evaluated:
+            lines.append(f"| {name} | {a['strategy']} | {a['success_rate']:.2f} | {a['current_strategy_rate']:.2f} | {a['action_error']:.4f} |")
     if interrupted or not report["complete"]:
         lines += ["", f"**Incomplete**: {len(episodes)} of {cfg.total_episodes} episodes; resume with `--resume=true`."]
     lines += ["", "![run](report.png)", ""]
@@ -131,10 +185,19 @@ def plot_report(episodes: list[dict], rounds: list[dict], report: dict, path: Pa
     ax_q.legend(loc="upper left", fontsize=8)
 
     r = [m["round"] for m in rounds]
-    ax_r.plot(r, [m["success_rate"] for m in rounds], "o-", label="success rate")
+    ax_r.plot(r, [m["success_rate"] for m in rounds], "o-", label="success rate (deployed, with help)")
     ax_r.plot(r, [m["coverage"] for m in rounds], "s-", label="coverage (all steps)")
+    ax_r.plot(r, [m["query_rate_robot"] for m in rounds], "x-", color="tab:red", label="robot query rate")
+    autonomous = [(m["round"], m["autonomous"]) for m in rounds if m.get("autonomous")]
+    if report.get("final_autonomous"):
+        autonomous.append((len(rounds), report["final_autonomous"]))  # after the last fine-tune
+    if autonomous:
+        x = [k for k, _ in autonomous]
+        ax_r.plot(x, [a["success_rate"] for _, a in autonomous], "D-", color="tab:purple", label="autonomous success")
+        ax_r.plot(x, [a["current_strategy_rate"] for _, a in autonomous], "v:", color="tab:brown",
+                  label="autonomous: follows current strategy")  # fmt: skip
     ax_r.set_ylim(0, 1.05)
-    ax_r.set_xlabel("round")
+    ax_r.set_xlabel("round (autonomous points: the policy deployed in that round; last: after the final fine-tune)")
     ax2 = ax_r.twinx()
     ax2.plot(r, [m["action_error"] for m in rounds], "^--", color="tab:green", label="action error to current expert")
     ax2.set_ylabel("action error")

@@ -1,0 +1,58 @@
+#!/usr/bin/env python
+"""Per-round table of one or more lerobot-conformal-dagger runs, from their metrics.json:
+robot query rate, labels, all-step coverage per score group, success with help, and the
+gate-off autonomous success / current-strategy rate of the policy deployed in the round
+(the last row: after the final fine-tune). The tables in docs/dagger.md come from it:
+
+    python scripts/dagger_table.py outputs/demo [outputs/other_run ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def table(run: Path) -> str:
+    m = json.loads((run / "metrics.json").read_text())
+    groups = list(m.get("group_coverage", {}))
+    shift = m.get("shift_round")
+    lines = [
+        f"{run}: world {m['world']}, gate {m['gate']}, p_h {m['p_h']}, tau {m['tau']:.3f}, first shifted round {shift}",
+        "",
+        "| round | robot query rate | labels | " + " | ".join(f"coverage {g}" for g in groups)
+        + " | success (with help) | autonomous success | follows current strategy |",
+        "|" + " --- |" * (6 + len(groups)),
+    ]  # fmt: skip
+    for r in m["rounds"]:
+        a = r.get("autonomous") or {}
+        cov = [f"{r['group_coverage'][g]['all_steps']:.3f}" for g in groups] if r.get("group_coverage") else ["-"] * len(groups)
+        mark = " (shift)" if r["round"] == shift else ""
+        lines.append(
+            f"| {r['round']}{mark} | {r['query_rate_robot']:.2f} | {r['labels']} | " + " | ".join(cov)
+            + f" | {r['success_rate']:.2f} | {a.get('success_rate', float('nan')):.2f} | {a.get('current_strategy_rate', float('nan')):.2f} |"
+        )  # fmt: skip
+    final = m.get("final_autonomous") or {}
+    if final:
+        cells = ["final", "", ""] + [""] * len(groups) + ["", f"{final['success_rate']:.2f}", f"{final['current_strategy_rate']:.2f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    total = sum(r["labels"] for r in m["rounds"])
+    over = ", ".join(f"{g} {c['all_steps']:.3f}" for g, c in m.get("group_coverage", {}).items())
+    lines += ["", f"labels in all: {total}; all-step coverage over the run: {over}"]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", nargs="+", type=Path, help="output directories of lerobot-conformal-dagger runs")
+    args = parser.parse_args()
+    for run in args.runs:
+        if not (run / "metrics.json").exists():
+            parser.error(f"{run / 'metrics.json'} does not exist")
+        print(table(run))
+        print()
+
+
+if __name__ == "__main__":
+    main()
