@@ -2,7 +2,7 @@
 
 The base policy's config is stored as a plain dict (draccus-encoded) plus its type name:
 a field typed `PreTrainedConfig` saves, but `PreTrainedConfig.from_pretrained` then recurses
-forever in draccus (LEROBOT_NOTES.md). Everything lerobot asks a policy config for (features,
+forever in draccus (lerobot 0.6.1). Everything lerobot asks a policy config for (features,
 delta indices, optimizer and scheduler presets, normalization) is answered by the base.
 """
 
@@ -143,10 +143,28 @@ class ConformalConfig(PreTrainedConfig):
 
     @property
     def base(self) -> PreTrainedConfig:
-        """The base policy's config, decoded from base_config (cached)."""
+        """The base policy's config: decoded from base_config (cached while that dict is the
+        same object), then brought in line with the wrapper's current device, features and
+        normalization mapping on every read. lerobot's make_policy assigns features (and a
+        user or lerobot-train may assign the device) after the config was built; the base,
+        its processors and the wrapper must all see the same values."""
         cached = getattr(self, "_base_cache", None)
         if cached is not None and cached[0] is self.base_config:
-            return cached[1]
+            base = cached[1]
+        else:
+            base = self._decode_base()
+            object.__setattr__(self, "_base_cache", (self.base_config, base))
+        if self.device is not None:
+            base.device = self.device
+        if self.input_features:
+            base.input_features = self.input_features
+        if self.output_features:
+            base.output_features = self.output_features
+        if self.normalization_mapping:
+            base.normalization_mapping = self.normalization_mapping
+        return base
+
+    def _decode_base(self) -> PreTrainedConfig:
         known = PreTrainedConfig.get_known_choices()
         if self.base_type not in known:
             import lerobot.policies  # noqa: F401  (registers lerobot's own types when nothing else has)
@@ -161,17 +179,7 @@ class ConformalConfig(PreTrainedConfig):
             raise ValueError("a conformal policy cannot wrap another conformal policy")
         config_cls = PreTrainedConfig.get_choice_class(self.base_type)
         encoded = {k: v for k, v in self.base_config.items() if k != "type"}
-        base = draccus.decode(config_cls, encoded)
-        # The wrapper decides where everything runs.
-        if self.device is not None:
-            base.device = self.device
-        # Features are set on the wrapper by lerobot's make_policy; keep the base in step.
-        if self.input_features:
-            base.input_features = self.input_features
-        if self.output_features:
-            base.output_features = self.output_features
-        object.__setattr__(self, "_base_cache", (self.base_config, base))
-        return base
+        return draccus.decode(config_cls, encoded)
 
     @property
     def chunk_length(self) -> int:

@@ -15,8 +15,6 @@ The IQT state is also kept in buffers (`iqt_state.*`), so it is saved in model.s
 and survives save/load, lerobot-train checkpoints and the Hub.
 """
 
-from __future__ import annotations
-
 import logging
 from dataclasses import dataclass, field
 from typing import Any
@@ -454,7 +452,7 @@ class ConformalPolicy(PreTrainedPolicy):
         return cls.wrap(base, config, dataset_stats=stats), preprocessor, postprocessor
 
     @classmethod
-    def wrap(cls, base: PreTrainedPolicy, config: ConformalConfig, dataset_stats: dict | None = None) -> ConformalPolicy:
+    def wrap(cls, base: PreTrainedPolicy, config: ConformalConfig, dataset_stats: dict | None = None) -> "ConformalPolicy":
         """Wrap an already-built (e.g. trained) base policy instance, keeping its weights."""
         policy = cls(config, dataset_stats=dataset_stats)
         policy.base.load_state_dict(base.state_dict())
