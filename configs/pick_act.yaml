@@ -6,7 +6,6 @@ shift: {kind: sudden, before: top, after: side, at_episode: 10}
 policy:
   type: act
   demos: 30
-  demo_noise: 0.0  # noise on the gripper command would open and close it at random
   calibration_demos: 5
   train_steps: 800
   chunk_size: 10

@@ -30,11 +30,11 @@ gate:
   type: conformal
   p_h: 0.2
   handover_steps: 1
-  tau_scale: 2.0  # tau = 2 x the warm-started u_t
+  tau_scale: 3.0  # tau = 3 x the warm-started u_t
 rounds: 6
 episodes_per_round: 20
 finetune_steps: 400
 finetune_recency: 0.3
-recalibration_holdout: 0.2
+recalibration_every: 5
 eval_episodes: 10
 output_dir: outputs/dagger_reach_act

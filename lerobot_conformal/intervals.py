@@ -1,4 +1,4 @@
-"""Prediction intervals around action chunks, calibrated by IQT (ALGORITHM.md sec. 2).
+"""Prediction intervals around action chunks, calibrated by IQT (docs/method.md).
 
 Action dimensions are split into score groups, each with its own trackers, because a metre
 and a radian are not comparable:
@@ -195,17 +195,21 @@ class ChunkIntervals:
         return {"signed": q_signed, "norm": q_norm}
 
     def recalibrate(self, predictions: np.ndarray, targets: np.ndarray, valid: np.ndarray | None = None,
-                    min_count: int = 20) -> np.ndarray:  # fmt: skip
+                    min_count: int = 20) -> bool:  # fmt: skip
         """Re-warm-start the current quantiles from fresh held-out (prediction, target) pairs,
-        e.g. of a policy just fine-tuned, keeping counters and windows. Like calibrate(), per
-        horizon step, but only the horizons with at least `min_count` valid pairs move (the
-        others keep their q). Returns the (H,) bool mask of the horizons that moved."""
+        e.g. of a policy just fine-tuned: every tracker's q becomes the split-conformal
+        quantile of its fresh scores (as calibrate() computes them) and its step scale's
+        window restarts from the largest of them; counters and q0 are kept. All or nothing:
+        when some horizon step has fewer than `min_count` valid pairs nothing changes (a
+        mix of fresh and stale trackers would make u_t, which averages horizons, mean
+        neither). Returns whether the trackers moved."""
         residual, valid = self._calibration_residuals(predictions, targets, valid)
+        if valid.sum(axis=0).min() < max(int(min_count), 1):
+            return False
         (q_signed, q_norm), (max_signed, max_norm) = self._conformal_quantiles(residual, valid, with_max=True)
-        moved = valid.sum(axis=0) >= max(int(min_count), 1)
-        self.signed.set_q(q_signed, where=np.broadcast_to(moved[:, None, None], self.signed.shape), window_scale=max_signed)
-        self.norm.set_q(q_norm, where=np.broadcast_to(moved[:, None], self.norm.shape), window_scale=max_norm)
-        return moved
+        self.signed.set_q(q_signed, window_scale=max_signed)
+        self.norm.set_q(q_norm, window_scale=max_norm)
+        return True
 
     def _calibration_residuals(self, predictions, targets, valid) -> tuple[np.ndarray, np.ndarray]:
         """Checked (targets - predictions, valid) of calibration pairs (N, H, D)."""

@@ -1,6 +1,6 @@
 """Intermittent Quantile Tracking (IQT): online quantiles calibrated from sparse labels.
 
-This module is the numerical core of ConformalDAgger (ALGORITHM.md sec. 3) and imports
+This module is the numerical core of ConformalDAgger (docs/method.md, "IQT") and imports
 nothing from lerobot. One `IntermittentQuantileTracker` holds an array of independent
 trackers; each keeps a quantile q of its score stream and moves it only when a label
 arrives, by a step divided by the probability p that the label would arrive:

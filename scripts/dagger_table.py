@@ -37,10 +37,35 @@ def table(run: Path) -> str:
     if final:
         cells = ["final", "", ""] + [""] * len(groups) + ["", f"{final['success_rate']:.2f}", f"{final['current_strategy_rate']:.2f}"]
         lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", goals(m)]
     total = sum(r["labels"] for r in m["rounds"])
     over = ", ".join(f"{g} {c['all_steps']:.3f}" for g, c in m.get("group_coverage", {}).items())
     lines += ["", f"labels in all: {total}; all-step coverage over the run: {over}"]
     return "\n".join(lines)
+
+
+def goals(m: dict) -> str:
+    """The method's goals on a run with a shift: quiet before (last pre-shift round's robot
+    query rate <= 0.10), loud at it (first shifted round >= max(3 x that, 0.25)), quiet
+    after (last round <= 0.15), autonomous again (final success and current-strategy rate
+    >= 0.8), calibrated (all-step coverage per score group within 0.05 of 1 - alpha)."""
+    rounds, k = m["rounds"], m.get("shift_round")
+    if not k or k >= len(rounds):
+        return "goals: not applicable (no shift inside the run)"
+    pre, first, last = rounds[k - 1]["query_rate_robot"], rounds[k]["query_rate_robot"], rounds[-1]["query_rate_robot"]
+    final = m.get("final_autonomous") or {}
+    target = 1 - m["alpha"]
+    checks = {
+        f"pre-shift {pre:.2f} <= 0.10": pre <= 0.10,
+        f"first shifted {first:.2f} >= {max(3 * pre, 0.25):.2f}": first >= max(3 * pre, 0.25),
+        f"last {last:.2f} <= 0.15": last <= 0.15,
+        f"final autonomous success {final.get('success_rate', 0):.2f} >= 0.8": final.get("success_rate", 0) >= 0.8,
+        f"final current strategy {final.get('current_strategy_rate', 0):.2f} >= 0.8": final.get("current_strategy_rate", 0) >= 0.8,
+    }
+    for g, c in m.get("group_coverage", {}).items():
+        checks[f"coverage {g} {c['all_steps']:.3f} within 0.05 of {target:.2f}"] = abs(c["all_steps"] - target) <= 0.05
+    failed = [name for name, ok in checks.items() if not ok]
+    return "goals: all hold" if not failed else "goals not met: " + "; ".join(failed)
 
 
 def main() -> None:

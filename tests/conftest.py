@@ -107,7 +107,8 @@ def tiny_diffusion_checkpoint(synthetic_dataset, tmp_path_factory):
 
 def small_config(out, **overrides):
     """A deployment run small enough for the tests: tiny ACT, 2 rounds x 2 episodes, a
-    sudden shift at episode 2, 2 autonomous evaluation episodes, recency-weighted fine-tune."""
+    sudden shift at episode 2, 2 autonomous evaluation episodes, recency-weighted fine-tune,
+    a re-warm-start after it."""
     from lerobot_conformal.dagger.config import DaggerConfig, DeploymentConformal, ExpertShift, GateConfig, PolicySource
     from lerobot_conformal.policies.conformal.configuration_conformal import AskRule
 
@@ -121,6 +122,8 @@ def small_config(out, **overrides):
         episodes_per_round=2,
         finetune_steps=5,
         finetune_recency=0.5,
+        recalibration_every=2,  # the second episode of each round is held out ...
+        recalibration_min_pairs=1,  # ... and re-warm-starts the trackers after the fine-tune
         eval_episodes=2,
         batch_size=8,
         output_dir=out,

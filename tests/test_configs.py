@@ -25,7 +25,7 @@ def test_config_parses(path):
 
 def test_reach_act_config_is_the_embedded_default():
     written, embedded = parse(Path("configs/reach_act.yaml") if Path("configs/reach_act.yaml").exists() else CONFIGS[0]), DaggerConfig()
-    for field in ("world", "rounds", "episodes_per_round", "finetune_steps", "finetune_recency", "recalibration_holdout", "eval_episodes"):
+    for field in ("world", "rounds", "episodes_per_round", "finetune_steps", "finetune_recency", "recalibration_every", "eval_episodes"):
         assert getattr(written, field) == getattr(embedded, field)
     assert (written.shift.kind, written.shift.before, written.shift.after, written.shift.at_episode) == (
         embedded.shift.kind, embedded.shift.before, embedded.shift.after, embedded.shift.at_episode)  # fmt: skip

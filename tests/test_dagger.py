@@ -75,17 +75,28 @@ def test_rerun_recording_has_one_entry_per_loop_step(small_run):
     assert {row["episode"] for row in entries["/world/tube"] if row.get("episode") is not None} == set(range(cfg.total_episodes))
 
 
-def test_fine_tuning_changes_weights_and_keeps_the_iqt_state(small_run):
-    cfg, _ = small_run
+def test_fine_tuning_changes_weights_and_re_warm_starts_the_trackers(small_run):
+    cfg, report = small_run
     checkpoints = cfg.output_dir / "checkpoints"
-    deployed = load_file(checkpoints / "round_00_deployed" / "model.safetensors")
-    tuned = load_file(checkpoints / "round_00" / "model.safetensors")
-    iqt = [k for k in deployed if k.startswith("iqt_state.")]
-    assert iqt and all(torch.equal(deployed[k], tuned[k]) for k in iqt)
+    state = json.loads((cfg.output_dir / "state.json").read_text())
+    # A round can re-warm-start only when its held-out episode brought labels.
+    for m in report["rounds"]:
+        heldout = state.get("heldout", {}).get(str(m["round"]), [])
+        assert m["recalibrated"] in ((True, False) if heldout else (None,)), m["round"]
+        assert all(state["train_rounds"][i] == m["round"] for i in heldout)
+    r = next(m["round"] for m in report["rounds"] if m["recalibrated"])
+    deployed = load_file(checkpoints / f"round_{r:02d}_deployed" / "model.safetensors")
+    tuned = load_file(checkpoints / f"round_{r:02d}" / "model.safetensors")
     assert any(not torch.equal(deployed[k], tuned[k]) for k in deployed if k.startswith("base."))
-    # ... and the trackers did learn during the round (labels arrived).
+    # The quantiles moved; counters and warm start were kept.
+    q_keys = [k for k in deployed if k.startswith("iqt_state.") and k.endswith("__q")]
+    kept = [k for k in deployed if k.startswith("iqt_state.") and ("labels" in k or "steps" in k or "q0" in k)]
+    assert q_keys and kept
+    assert any(not torch.equal(deployed[k], tuned[k]) for k in q_keys)
+    assert all(torch.equal(deployed[k], tuned[k]) for k in kept)
+    # ... and the trackers did learn during the rounds (labels arrived).
     initial = load_file(checkpoints / "initial" / "model.safetensors")
-    assert any(not torch.equal(initial[k], deployed[k]) for k in iqt)
+    assert any(not torch.equal(initial[k], deployed[k]) for k in q_keys)
 
 
 def test_resume_after_an_interruption_inside_the_loop(tmp_path, monkeypatch):
@@ -138,12 +149,16 @@ def test_bad_settings_fail_before_anything_runs(tmp_path):
 
 
 @pytest.mark.slow
-def test_conformal_gate_asks_more_after_the_shift_and_adapts(tmp_path):
-    """The behaviour that matters, on the embedded default (about 5 minutes on 2 cores)."""
+def test_the_embedded_default_is_quiet_before_the_shift_loud_at_it_and_autonomous_after(tmp_path):
+    """The goals of the method on the embedded default (about 6 minutes on 2 cores)."""
     cfg = DaggerConfig(output_dir=tmp_path / "default")
     report = run_dagger(cfg, progress=False)
     rounds, s = report["rounds"], report["shift_round"]
-    pre = np.mean([m["query_rate_robot"] for m in rounds[:s]])
-    assert rounds[s]["query_rate_robot"] > pre
-    errors = [m["action_error"] for m in rounds[s:]]
-    assert errors[-1] < errors[0]
+    pre, first, last = (rounds[i]["query_rate_robot"] for i in (s - 1, s, -1))
+    assert pre <= 0.10, pre
+    assert first >= max(3 * pre, 0.25), (pre, first)
+    assert last <= 0.15, last
+    final = report["final_autonomous"]
+    assert final["success_rate"] >= 0.8 and final["current_strategy_rate"] >= 0.8, final
+    for group, coverage in report["group_coverage"].items():
+        assert abs(coverage["all_steps"] - (1 - cfg.conformal.alpha)) <= 0.05, (group, coverage)

@@ -28,15 +28,26 @@ def test_path_distance_is_symmetric_and_zero_on_the_same_path():
 
 @pytest.mark.parametrize("strategy", ["left", "right", "over"])
 def test_each_expert_is_recognised_as_following_its_own_strategy(strategy):
+    """A perturbed expert (DART-style noise on every executed step: another path, the same
+    route) is matched to its own strategy from the same start."""
     world = get_world("conformal_reach")
     env = world.make_env(False)
     evaluator = AutonomyEvaluator(world, env, episodes=5, seed=0)
+    expert = world.make_expert(strategy)
+    rng = np.random.default_rng(1)
     try:
         for seed in evaluator.seeds:
-            path = evaluator.reference_path(strategy, seed, (0.0, 0.0))
-            # a copy with small noise, so the match is not just identity
-            noisy = path + np.random.default_rng(seed).normal(0, 0.003, path.shape)
-            assert evaluator.followed_strategy(noisy, seed, (0.0, 0.0)) == strategy
+            obs, _ = world.reset(env, seed)
+            path = []
+            for _ in range(world.max_steps):
+                path.append(world.effector_position(world.state_observation(obs, env)[0]))
+                action = expert.act(world.expert_observation(env, obs)) + rng.normal(0.0, 0.3, 4)
+                obs, _, terminated, truncated, _ = env.step(np.clip(action, -1, 1).astype(np.float32))
+                if terminated or truncated:
+                    break
+            path = np.array(path)
+            assert path_distance(path, evaluator.reference_path(strategy, seed, (0.0, 0.0))) > 0.002  # not the same path
+            assert evaluator.followed_strategy(path, seed, (0.0, 0.0)) == strategy
     finally:
         env.close()
     assert evaluator.seeds == [EVAL_SEED_BASE + i for i in range(5)]
@@ -78,11 +89,19 @@ def test_weighted_sampling_swaps_lerobots_sampler_only_inside_the_block():
             pass
 
 
-def test_tau_scale_without_a_warm_start_is_refused(tmp_path):
+def test_tau_scale_without_a_warm_start_is_refused_before_anything_is_written(tmp_path, tiny_act_checkpoint):
+    from lerobot_conformal.dagger.loop import run_dagger
+
     with pytest.raises(ValueError, match="calibration_demos"):
         DaggerConfig(policy=PolicySource(calibration_demos=0), output_dir=tmp_path / "x")
-    # with an explicit tau it runs
+    # with an explicit tau, or a gate that has no threshold, it is accepted
     DaggerConfig(policy=PolicySource(calibration_demos=0), gate=GateConfig(tau_scale=None), output_dir=tmp_path / "x")
+    DaggerConfig(policy=PolicySource(calibration_demos=0), gate=GateConfig(type="human"), output_dir=tmp_path / "x")
+    # a plain ACT checkpoint is wrapped without calibration data: refused up front
+    cfg = DaggerConfig(policy=PolicySource(path=str(tiny_act_checkpoint)), output_dir=tmp_path / "y")
+    with pytest.raises(ValueError, match="lerobot-conformal-wrap"):
+        run_dagger(cfg, progress=False)
+    assert not (tmp_path / "y").exists()
 
 
 def test_each_round_is_scored_against_its_own_expert():
@@ -102,8 +121,16 @@ def test_the_policy_replans_before_acting_once_the_expert_has_acted(small_run):
     policy, pre, post = load_policy(cfg.output_dir / "checkpoints" / "initial")
     policy.base.config.n_action_steps = 3  # queue three actions per chunk
     events: list[str] = []
+    chunk_steps: list[int] = []  # the step the current chunk was predicted at, after each select
     select, replan = policy.select_action, policy.replan
-    policy.select_action = lambda batch: (events.append("select"), select(batch))[1]
+
+    def logged_select(batch):
+        events.append("select")
+        action = select(batch)
+        chunk_steps.append(policy._run.chunk_step)
+        return action
+
+    policy.select_action = logged_select
     policy.replan = lambda: (events.append("replan"), replan())[1]
     world = get_world(cfg.world)
     env = world.make_env(False)
@@ -123,6 +150,10 @@ def test_the_policy_replans_before_acting_once_the_expert_has_acted(small_run):
     assert len(per_step) == result.steps
     for t in range(1, result.steps):
         assert per_step[t] == (["replan", "select"] if labelled[t - 1] else ["select"]), t
+        if labelled[t - 1]:
+            assert chunk_steps[t] == t, t  # a chunk planned from this step's state, not a queued one
+    # and the queue does work: without a label before it, some step executes a queued action
+    assert any(chunk_steps[t] < t for t in range(1, result.steps) if not labelled[t - 1])
 
 
 def test_metrics_carry_autonomy_and_per_group_coverage(small_run):
@@ -177,7 +208,7 @@ def test_weighted_training_fits_the_heavier_episode_better(tmp_path, synthetic_d
     assert errors["episode0"] < 0.8 * errors["uniform"], errors
 
 
-def test_recalibrate_moves_only_horizons_with_enough_pairs_and_keeps_the_rest():
+def test_recalibrate_moves_every_tracker_or_none_and_keeps_the_counters():
     from lerobot_conformal.intervals import ChunkIntervals, ScoreGroup
 
     intervals = ChunkIntervals(2, 3, [ScoreGroup("position", [0], "norm"), ScoreGroup("yaw", [1], "signed")], alpha=0.1)
@@ -191,15 +222,17 @@ def test_recalibrate_moves_only_horizons_with_enough_pairs_and_keeps_the_rest():
     targets = rng.normal(0.0, 0.1, (n, 3, 2))
     valid = np.ones((n, 3), dtype=bool)
     valid[10:, 2] = False  # horizon 2: only 10 pairs
-    q_before = intervals.norm.q.copy()
-    moved = intervals.recalibrate(predictions, targets, valid, min_count=20)
-    np.testing.assert_array_equal(moved, [True, True, False])
+    q_before, signed_before = intervals.norm.q.copy(), intervals.signed.q.copy()
+    assert intervals.recalibrate(predictions, targets, valid, min_count=20) is False
+    np.testing.assert_array_equal(intervals.norm.q, q_before)  # all or nothing: nothing
+    np.testing.assert_array_equal(intervals.signed.q, signed_before)
+    assert intervals.recalibrate(predictions, targets, valid, min_count=10) is True
     q = intervals.norm.q
-    assert q[0, 0] < 1.0 and q[1, 0] < 1.0  # the residuals are ~0.1, not 5
-    assert q[2, 0] == q_before[2, 0]  # too few pairs: unchanged
-    np.testing.assert_array_equal(intervals.norm.labels_seen, labels_before)  # counters kept
+    assert np.all(q < 1.0)  # the residuals are ~0.1, not 5
     expected = np.sort(np.abs(targets[:, 0, 0]))[int(np.ceil((n + 1) * 0.9)) - 1]
     assert q[0, 0] == pytest.approx(expected)
+    np.testing.assert_array_equal(intervals.norm.labels_seen, labels_before)  # counters kept
+    np.testing.assert_array_equal(intervals.norm.q0, np.full((3, 1), 5.0))  # the warm start too
     with pytest.raises(ValueError, match="shapes"):
         intervals.recalibrate(predictions[:, :2], targets, valid)
 
@@ -210,7 +243,7 @@ def test_fine_tune_weights_zero_the_held_out_segments_of_the_round():
     state = {"train_rounds": [-1, -1, 0, 0, 1], "heldout": {"0": [3]}}
     np.testing.assert_allclose(finetune_weights(state, 5, 0, 1.0), [1, 1, 1, 0, 1])
     assert finetune_weights(state, 5, 1, 1.0) is None  # round 1 held nothing out: uniform
-    np.testing.assert_allclose(finetune_weights(state, 5, 0, 0.5), [0.5, 0.5, 1, 0, 2])
+    np.testing.assert_allclose(finetune_weights(state, 5, 0, 0.5), [0.5, 0.5, 1, 0, 1])  # no negative age
 
 
 def test_set_q_with_a_window_scale_restarts_the_step_scale():

@@ -60,7 +60,7 @@ class GateConfig:
     # Scale-free threshold: tau = tau_scale x u_t of the warm-started intervals (what the
     # policy's uncertainty is on held-out demos of the strategy it learned). None: use
     # --conformal.ask.tau as given.
-    tau_scale: float | None = 2.0
+    tau_scale: float | None = 3.0
 
     def __post_init__(self) -> None:
         if self.type not in GATE_TYPES:
@@ -87,7 +87,7 @@ class ExpertShift(ShiftSchedule):
 @dataclass
 class DeploymentConformal(ConformalSettings):
     # Both worlds act with xyz steps in dims 0-2 (a metre-like group: one ball) and one more
-    # dim (yaw or gripper) on its own; u_t reads the position group (ALGORITHM.md sec. 4).
+    # dim (yaw or gripper) on its own; u_t reads the position group (docs/method.md).
     score_groups: list[ScoreGroup] = field(
         default_factory=lambda: [ScoreGroup("position", [0, 1, 2], "norm"), ScoreGroup("dim3", [3], "signed")]
     )
@@ -117,11 +117,12 @@ class DaggerConfig:
     # Fine-tuning samples a training episode with weight finetune_recency ** (its age in
     # rounds; demos are round -1): 1 = uniform over all frames; < 1 favours recent labels.
     finetune_recency: float = 0.3
-    # Every round(1 / x)-th labelled segment of a round is held out of that round's fine-tune
-    # and re-warm-starts the trackers of the fine-tuned policy (split conformal on fresh data;
-    # horizons with fewer than recalibration_min_pairs pairs keep their q). 0: off (the IQT
-    # state carries over unchanged, as in the paper).
-    recalibration_holdout: float = 0.2
+    # Every recalibration_every-th deployment episode of a round is held out of that round's
+    # fine-tune (all its labelled frames), and re-warm-starts the trackers of the fine-tuned
+    # policy (split conformal on fresh data), if every tracked horizon step has at least
+    # recalibration_min_pairs held-out pairs. 0: off (the IQT state carries over unchanged,
+    # as in the paper).
+    recalibration_every: int = 5
     recalibration_min_pairs: int = 20
     # Gate-off evaluation episodes (fixed seeds, the same every round) of the initial policy
     # and after every fine-tune, scored against the expert of the round; 0: none.
@@ -142,15 +143,18 @@ class DaggerConfig:
             raise ValueError(f"finetune_steps must be >= 0, got {self.finetune_steps}")
         if not 0 < self.finetune_recency <= 1:
             raise ValueError(f"finetune_recency must be in (0, 1], got {self.finetune_recency}")
-        if not 0 <= self.recalibration_holdout <= 0.5:
-            raise ValueError(f"recalibration_holdout must be in [0, 0.5], got {self.recalibration_holdout}")
+        if self.recalibration_every < 0 or self.recalibration_every == 1:
+            raise ValueError(f"recalibration_every must be 0 (off) or >= 2, got {self.recalibration_every}")
+        if self.recalibration_every and self.conformal.spread != "none":
+            raise ValueError("recalibration_every > 0 re-warm-starts raw-score trackers; with --conformal.spread "
+                             f"{self.conformal.spread!r} (normalised scores) set --recalibration_every=0")  # fmt: skip
         if self.recalibration_min_pairs < 1:
             raise ValueError(f"recalibration_min_pairs must be >= 1, got {self.recalibration_min_pairs}")
         if self.eval_episodes < 0:
             raise ValueError(f"eval_episodes must be >= 0, got {self.eval_episodes}")
         if self.record not in RECORD_MODES:
             raise ValueError(f"record must be one of {RECORD_MODES}, got {self.record!r}")
-        if self.gate.tau_scale is not None and self.policy.path is None and self.policy.calibration_demos == 0:
+        if self.gate.type == "conformal" and self.gate.tau_scale is not None and self.policy.path is None and self.policy.calibration_demos == 0:
             raise ValueError(
                 "gate.tau_scale sets tau relative to the split-conformal warm start, which needs held-out demos: "
                 "keep --policy.calibration_demos > 0, or give the threshold: --gate.tau_scale=null --conformal.ask.tau=<width>"

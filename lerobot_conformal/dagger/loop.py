@@ -1,4 +1,4 @@
-"""The ConformalDAgger deployment loop (ALGORITHM.md sec. 4), in simulation.
+"""The ConformalDAgger deployment loop (docs/dagger.md, docs/method.md), in simulation.
 
 Per control step: the policy's action and interval (ConformalPolicy), the gate's p_r, coin
 flips for the robot's query and the human's own intervention p_h, p_t = 1 - (1 - p_r)(1 - p_h).
@@ -8,7 +8,10 @@ label came. Once the expert takes over it keeps control `gate.handover_steps` st
 with p_t = 1), then hands back and the policy replans.
 
 Between rounds the base policy inside the ConformalPolicy is fine-tuned with lerobot's
-trainer on the base demos plus every intervened segment so far; the IQT state carries over.
+trainer on the base demos plus every intervened segment so far, recent rounds weighted more
+(--finetune_recency), except the round's held-out episodes; those then re-warm-start the
+fine-tuned policy's trackers (--recalibration_every). Gate-off evaluation episodes score the
+initial policy and every fine-tuned one (--eval_episodes).
 
 Outputs in output_dir: dataset/ (deployment episodes, LeRobotDataset v3), train_data/ (demos +
 interventions), checkpoints/ (one conformal checkpoint per round), episodes.jsonl, state.json,
@@ -365,6 +368,23 @@ def prepare_initial_policy(run: Run) -> Path:
     return initial
 
 
+def check_threshold_source(cfg: DaggerConfig) -> None:
+    """Before anything is written: gate.tau_scale needs a warm start, which a plain ACT or
+    Diffusion checkpoint (wrapped here without calibration data) does not have."""
+    if cfg.gate.type != "conformal" or cfg.gate.tau_scale is None or not cfg.policy.path:
+        return
+    config = Path(cfg.policy.path) / "config.json"
+    if not config.exists():
+        raise FileNotFoundError(f"--policy.path={cfg.policy.path} has no config.json: not a lerobot checkpoint")
+    kind = json.loads(config.read_text()).get("type")
+    if kind != "conformal":
+        raise ValueError(
+            f"--policy.path is a {kind!r} checkpoint, wrapped here without calibration data, so it has no warm start "
+            "for gate.tau_scale. Wrap it with calibration first (`lerobot-conformal-wrap --policy.path=... "
+            "--calibration.repo_id=... --output_dir=...`) and pass that, or set --gate.tau_scale=null --conformal.ask.tau=<width>"
+        )
+
+
 def base_cache_dir(cfg: DaggerConfig, base_config) -> Path | None:
     """Where a fresh base (its demos and trained checkpoint) is cached across runs, keyed by
     everything that determines it (--policy.cache_dir; None: no cache). Runs that differ
@@ -434,6 +454,7 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
     else:
         if out.exists() and any(out.iterdir()):
             raise FileExistsError(f"output_dir {out} exists and is not empty: pass --resume=true or another --output_dir")
+        check_threshold_source(cfg)
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.json").write_text(json.dumps(_config_dict(cfg), indent=2, default=str))
         initial = prepare_initial_policy(run)
@@ -471,7 +492,8 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
     train = _open_dataset(world, train_target, cfg.images, image_shape, None, resume_datasets)
     if not train_exists and state.get("demos"):
         repo, root, episodes = state["demos"]
-        state["train_rounds"] = [-1] * copy_demos(repo, Path(root), episodes, train)
+        copied = copy_demos(repo, Path(root), episodes, train)
+        state["train_rounds"] = [-1] * copied
         run.save_state(state)
     evaluator = AutonomyEvaluator(world, env, cfg.eval_episodes, cfg.seed, cfg.images)
     autonomy = state.setdefault("autonomous", {})
@@ -484,8 +506,6 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
             autonomy[key] = evaluator.evaluate(policy, pre, post, strategy, layout)
             logger.info("autonomous, policy of round %s: %s", key, autonomy[key])
 
-    evaluate_autonomy(0, policy, pre, post)
-    run.save_state(state)
     viz = None
     if cfg.viz != "none":
         from lerobot_conformal.viz import TubeLogger
@@ -493,6 +513,12 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
         viz = TubeLogger.from_config(cfg, policy, out)
     interrupted = False
     try:
+        # The policy deployed next, if its evaluation is missing (a new run, or a crash
+        # between a fine-tune and its evaluation): nothing of its round has run yet.
+        upcoming = len(state["finetuned_rounds"])
+        if state["next_episode"] == upcoming * cfg.episodes_per_round:
+            evaluate_autonomy(upcoming, policy, pre, post)
+            run.save_state(state)
         for r in range(cfg.rounds):
             if r in state["finetuned_rounds"]:
                 continue
@@ -507,24 +533,22 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
                     for frame in frames:
                         deploy.add_frame(dict(frame))  # add_frame pops keys: keep ours whole
                     deploy.save_episode()
+                # Every k-th episode of a round is held out of that round's fine-tune (all its
+                # segments), to re-warm-start the trackers for the fine-tuned policy.
+                held_out = cfg.recalibration_every > 0 and (k - first) % cfg.recalibration_every == cfg.recalibration_every - 1
                 for segment in segments:
                     for frame in segment:
                         train.add_frame(base_frame(frame))
                     train.save_episode()
-                for _ in segments:
-                    # Every k-th labelled segment of a round is held out of that round's
-                    # fine-tune, to re-warm-start the trackers for the fine-tuned policy.
-                    rounds_so_far = state.setdefault("train_rounds", [])
-                    rounds_so_far.append(r)
-                    heldout = state.setdefault("heldout", {}).setdefault(str(r), [])
-                    count = state.setdefault("segments", {}).get(str(r), 0) + 1
-                    state["segments"][str(r)] = count
-                    if cfg.recalibration_holdout > 0 and count % round(1 / cfg.recalibration_holdout) == 0:
-                        heldout.append(len(rounds_so_far) - 1)
+                    index = train.meta.total_episodes - 1
+                    record_train_episode(state, index, r)
+                    if held_out:
+                        state.setdefault("heldout", {}).setdefault(str(r), []).append(index)
                 summary = result.summary(r)
                 with run.episodes_path.open("a") as f:
                     f.write(json.dumps(summary) + "\n")
                 run.save_policy(policy, pre, post, out / "live")
+                state["live"] = str(out / "live")
                 state["next_episode"] = k + 1
                 run.save_state(state)
                 bar.set_postfix(success=summary["success"], labels=summary["labels"], u=f"{np.mean(result.uncertainty):.3f}")
@@ -540,12 +564,16 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
                     episode_weights=finetune_weights(state, train.meta.total_episodes, r, cfg.finetune_recency),
                 )  # fmt: skip
                 policy, pre, post = load_policy(checkpoint, cfg.policy.device)
-                recalibrate_after_finetune(policy, pre, train_target, state.get("heldout", {}).get(str(r), []), r, cfg)
-                run.save_policy(policy, pre, post, out / "live")
+                moved = recalibrate_after_finetune(policy, pre, train_target, state.get("heldout", {}).get(str(r), []), r, cfg)
+                state.setdefault("recalibrated", {})[str(r)] = moved
             round_checkpoint = run.save_policy(policy, pre, post, out / "checkpoints" / f"round_{r:02d}")
-            evaluate_autonomy(r + 1, policy, pre, post)
+            # The round is done once state.json says so; until then a resume redoes the
+            # fine-tune from live/ (the policy as deployed), from then on it deploys this.
             state["checkpoints"][str(r)] = str(round_checkpoint)
             state["finetuned_rounds"].append(r)
+            state["live"] = str(round_checkpoint)
+            run.save_state(state)
+            evaluate_autonomy(r + 1, policy, pre, post)
             run.save_state(state)
             train = _open_dataset(world, train_target, cfg.images, image_shape, None, resume=True)
     except KeyboardInterrupt:
@@ -565,6 +593,15 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
     return report
 
 
+def record_train_episode(state: dict, index: int, round_index: int) -> None:
+    """state["train_rounds"][i] = the round training episode i was labelled in (demos: -1),
+    by the dataset's own episode index: episodes saved before a crash and not yet in
+    state.json count for the round that saves the next one."""
+    rounds = state.setdefault("train_rounds", [])
+    rounds.extend([round_index] * (index + 1 - len(rounds)))
+    rounds[index] = round_index
+
+
 def finetune_weights(state: dict, episodes: int, current_round: int, recency: float) -> np.ndarray | None:
     """The fine-tune's episode weights: recency_weights, with this round's held-out segments
     at 0 (they calibrate the result); None when every weight is 1 (lerobot's own sampler)."""
@@ -578,21 +615,23 @@ def finetune_weights(state: dict, episodes: int, current_round: int, recency: fl
 
 
 def recalibrate_after_finetune(policy, preprocessor, train_target: DatasetTarget, heldout: list[int], round_index: int,
-                               cfg: DaggerConfig) -> None:  # fmt: skip
+                               cfg: DaggerConfig) -> bool | None:  # fmt: skip
     """Re-warm-start the trackers of a just fine-tuned policy from its residuals on the round's
     held-out labelled segments (split conformal on fresh data). The quantiles the trackers
     hold were learned on the policy before the fine-tune; without this the robot keeps asking
-    for as long as they take to walk down, however much the fine-tune improved it."""
+    for as long as they take to walk down, however much the fine-tune improved it.
+    Returns whether the trackers moved (None: nothing was held out)."""
     if not heldout:
-        return
+        return None
     from lerobot_conformal.calibration import calibration_pairs
 
     predictions, targets, valid = calibration_pairs(
         policy, preprocessor, train_target.repo_id, str(train_target.resolved_root()), heldout, cfg.batch_size, progress=False
     )
     moved = policy.intervals.recalibrate(predictions, targets, valid, min_count=cfg.recalibration_min_pairs)
-    logger.info("round %d: trackers of %d/%d horizon steps re-warm-started from %d held-out frames",
-                round_index, int(moved.sum()), moved.size, predictions.shape[0])  # fmt: skip
+    logger.info("round %d: trackers %s from %d held-out frames (fewest pairs at a horizon: %d)", round_index,
+                "re-warm-started" if moved else "kept", predictions.shape[0], int(valid.sum(axis=0).min()))  # fmt: skip
+    return moved
 
 
 def recency_weights(train_rounds: list[int], episodes: int, current_round: int, recency: float) -> np.ndarray | None:
@@ -607,7 +646,7 @@ def recency_weights(train_rounds: list[int], episodes: int, current_round: int, 
     if len(rounds) < episodes:  # episodes saved but not yet in state.json (an interrupted run)
         logger.warning("%d training episodes have no recorded round; counting them as round %d", episodes - len(rounds), current_round)
         rounds += [current_round] * (episodes - len(rounds))
-    age = current_round - np.asarray(rounds, dtype=np.float64)
+    age = np.maximum(current_round - np.asarray(rounds, dtype=np.float64), 0.0)
     return np.power(recency, age)
 
 

@@ -75,6 +75,9 @@ def write_report(run, cfg, interrupted: bool = False) -> dict:
     for m in rounds:
         if str(m["round"]) in autonomy:
             m["autonomous"] = autonomy[str(m["round"])]
+        # after this round's fine-tune: trackers re-warm-started (True), kept for lack of
+        # held-out pairs (False), nothing held out (None)
+        m["recalibrated"] = state.get("recalibrated", {}).get(str(m["round"]))
     report = {
         "world": cfg.world,
         "gate": cfg.gate.type,

@@ -39,6 +39,7 @@ class World:
     action_low: np.ndarray
     action_high: np.ndarray
     position_scale: float  # metres per unit of the xyz action dims (for drawing the tube)
+    motion_dims: tuple[int, ...]  # action dims that command motion (DART noise goes there, not on a gripper)
 
     def effector_position(self, state: np.ndarray) -> np.ndarray:
         """The end effector's xyz from observation.state."""
@@ -160,13 +161,14 @@ _WORLDS = {
         task="Reach the green pose without touching the red pillar.",
         fps=10, max_steps=100, strategies=REACH_STRATEGIES, state_dim=4, env_state_dim=8, action_dim=4,
         robot_type="conformal_reach_effector", image_keys=("overview",), _make=_make_reach, _expert=ReachExpert,
-        action_low=np.full(4, -1.0), action_high=np.full(4, 1.0), position_scale=0.03,
+        action_low=np.full(4, -1.0), action_high=np.full(4, 1.0), position_scale=0.03, motion_dims=(0, 1, 2, 3),
     ),
     "panda_pick": dict(
         task="Pick up the cube.",
         fps=10, max_steps=100, strategies=PICK_STRATEGIES, state_dim=18, env_state_dim=3, action_dim=4,
         robot_type="panda", image_keys=("front", "wrist"), _make=_make_pick, _expert=PickExpert,
         action_low=np.array([-1.0, -1.0, -1.0, 0.0]), action_high=np.array([1.0, 1.0, 1.0, 2.0]), position_scale=0.025,
+        motion_dims=(0, 1, 2),
     ),
 }  # fmt: skip
 

@@ -35,7 +35,8 @@ class DemosConfig:
     keep_failures: bool = False
     expert_speed: float | None = None  # conformal_reach only: scales the expert's commands
     # DART-style noise injection (Laskey et al. 2017): the executed action is the expert's
-    # plus Gaussian noise of this std (action units), the recorded action the expert's own.
+    # plus Gaussian noise of this std (action units) on the world's motion dims (not on a
+    # gripper command), the recorded action the expert's own.
     # The demos then show how to recover from small deviations, the states a learned policy
     # reaches in closed loop. 0: plain demos.
     noise: float = 0.0
@@ -58,6 +59,8 @@ def record_demos(cfg: DemosConfig, progress: bool = True) -> dict:
         raise ValueError(f"--noise must be >= 0, got {cfg.noise}")
     noise_rng = np.random.default_rng([cfg.seed, 7])
     low, high = world.action_low, world.action_high
+    noise_scale = np.zeros(world.action_dim)
+    noise_scale[list(world.motion_dims)] = cfg.noise
     env = world.make_env(cfg.images)
     start = time.perf_counter()
     dataset = create_dataset(world, cfg.dataset, cfg.images, image_shape_of(world, env, cfg.images, cfg.seed))
@@ -77,7 +80,7 @@ def record_demos(cfg: DemosConfig, progress: bool = True) -> dict:
                 dataset.add_frame(make_frame(world, env, obs, action, cfg.images))
                 executed = action
                 if cfg.noise > 0:
-                    executed = np.clip(action + noise_rng.normal(0.0, cfg.noise, action.shape), low, high).astype(np.float32)
+                    executed = np.clip(action + noise_rng.normal(0.0, 1.0, action.shape) * noise_scale, low, high).astype(np.float32)
                 obs, _, terminated, truncated, info = env.step(executed)
                 if terminated or truncated:
                     break
