@@ -95,8 +95,9 @@ def observe_chunk(
     horizon step - history_step[k] (if below history_rows[k]). Signed trackers are flat
     (H, S, 2) [hi, lo], norm trackers flat (H, G), so one horizon's trackers are one
     contiguous range and only the verified ranges are touched (a queue-based policy verifies
-    one horizon per step). The verified (slot, horizon) pairs go to verified[:m]; returns m.
-    Without a label the verified trackers only count the step.
+    one horizon per step). The verified (slot, horizon) pairs go to verified[:m]; returns m,
+    or -1, having changed no tracker, when a score is not finite. Without a label the
+    verified trackers only count the step.
     """
     n_signed = signed_dims.shape[0]
     n_groups = norm_f.shape[1] // history_pred.shape[1]
@@ -135,6 +136,17 @@ def observe_chunk(
                 norm_scores[glo + g] += residual * residual
         for g in range(n_groups):
             norm_scores[glo + g] = np.sqrt(norm_scores[glo + g])
+    # Every score of every verified horizon must be finite before any tracker moves (a
+    # finite label can still overflow, e.g. 1e308 - (-1e308)): -1 tells the caller to refuse.
+    if has_label:
+        for h in range(n_horizons):
+            if is_verified[h]:
+                for i in range(h * 2 * n_signed, (h + 1) * 2 * n_signed):
+                    if not np.isfinite(signed_scores[i]):
+                        return -1
+                for i in range(h * n_groups, (h + 1) * n_groups):
+                    if not np.isfinite(norm_scores[i]):
+                        return -1
     # One IQT call per run of consecutive verified horizons (their trackers are contiguous):
     # a policy predicting every step verifies horizons 0..m-1, a single run.
     run_start = -1

@@ -402,11 +402,31 @@ class ChunkIntervals:
             label, has_label, self.signed_dims, self._norm_dim_group, self._p_buffer,
             self._signed_scores, signed_err, self._norm_scores, norm_err, self._verified,
         )  # fmt: skip
+        if m < 0:
+            raise ValueError(f"label at step {step} cannot be scored: {self._non_finite_scores(step)}; no tracker was updated")
         return {
             "horizons": self._verified[:m, 1].copy(),
             "signed_err": signed_err.reshape(signed.shape),
             "norm_err": norm_err.reshape(norm.shape),
         }
+
+    def _non_finite_scores(self, step: int) -> str:
+        """Which (horizon, group) scores of a refused label were not finite (the kernel left
+        them in its score buffers)."""
+        signed = self._signed_scores.reshape(self.signed.shape)
+        norm = self._norm_scores.reshape(self.norm.shape)
+        names, signed_names = [], [self.groups[int(j)].name for j in self._signed_group]
+        for slot in range(self.horizon):
+            h = step - int(self._history_step[slot])
+            if not 0 <= h < int(self._history_rows[slot]):
+                continue
+            for j, name in enumerate(signed_names):
+                if not np.all(np.isfinite(signed[h, j])):
+                    names.append(f"horizon {h} {name} (dim {int(self.signed_dims[j])}) = {signed[h, j, 0]}")
+            for j, g in enumerate(self.norm_groups):
+                if not np.isfinite(norm[h, j]):
+                    names.append(f"horizon {h} {g.name} = {norm[h, j]}")
+        return "non-finite residual scores at " + ", ".join(names[:6]) + (f" and {len(names) - 6} more" if len(names) > 6 else "")
 
     # ----------------------------------------------------------- persistence
     def state_dict(self) -> dict[str, np.ndarray]:

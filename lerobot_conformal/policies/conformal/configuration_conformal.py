@@ -127,6 +127,23 @@ class ConformalConfig(PreTrainedConfig):
         if not self.output_features:
             self.output_features = copy.deepcopy(base.output_features)
         self.n_obs_steps = base.n_obs_steps
+        self._check_base_settings(base)
+
+    def _check_base_settings(self, base: PreTrainedConfig) -> None:
+        """Refuse base settings the intervals cannot follow, with what to change."""
+        executed = int(getattr(base, "n_action_steps", 1) or 1)
+        if self.conformal.horizon is not None and self.conformal.horizon < executed:
+            raise ValueError(
+                f"conformal.horizon={self.conformal.horizon} is below the base's n_action_steps={executed}: the policy "
+                f"would execute chunk rows that have no interval. Set conformal.horizon >= {executed} (or leave it unset "
+                "to track the whole chunk), or lower the base's n_action_steps"
+            )
+        if getattr(base, "temporal_ensemble_coeff", None) is not None:
+            raise ValueError(
+                "the base ACT uses temporal ensembling (temporal_ensemble_coeff is set): it executes a weighted mean of "
+                "overlapping chunks, not the chunk rows the intervals are built around. Set temporal_ensemble_coeff to "
+                "null (and use n_action_steps, or conformal.spread=overlap for a state-dependent spread)"
+            )
 
     @classmethod
     def from_base(cls, base: PreTrainedConfig, base_path: str | None = None, **kwargs: Any) -> ConformalConfig:

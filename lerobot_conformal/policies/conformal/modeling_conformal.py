@@ -27,7 +27,7 @@ from lerobot.configs.types import FeatureType
 from lerobot.policies.factory import get_policy_class
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.processor import TransitionKey, UnnormalizerProcessorStep, create_transition
-from lerobot.utils.constants import ACTION
+from lerobot.utils.constants import ACTION, OBS_IMAGES
 
 from lerobot_conformal.intervals import ChunkInterval, ChunkIntervals
 from lerobot_conformal.policies.conformal.configuration_conformal import BASE_EXTRAS, ConformalConfig, ConformalSettings
@@ -188,7 +188,7 @@ class ConformalPolicy(PreTrainedPolicy):
 
         def listener(*args: Any, **kw: Any) -> Tensor:
             chunk = original(*args, **kw)
-            self._on_chunk(chunk)
+            self._on_chunk(chunk, args[0] if args else kw.get("batch"))
             return chunk
 
         # An instance attribute shadows the method for this call only (set in __dict__
@@ -199,7 +199,7 @@ class ConformalPolicy(PreTrainedPolicy):
         finally:
             del base_dict["predict_action_chunk"]
 
-    def _on_chunk(self, chunk: Tensor) -> None:
+    def _on_chunk(self, chunk: Tensor, batch: dict[str, Tensor] | None = None) -> None:
         run = self._run
         if run.recording_step is None:
             return
@@ -209,7 +209,7 @@ class ConformalPolicy(PreTrainedPolicy):
             raise ValueError("the base policy predicted non-finite actions; check its checkpoint and inputs")
         run.chunk = real[:, :rows]
         run.chunk_step = run.recording_step
-        run.sigma = self._spread(run.chunk) if self.config.conformal.spread != "none" else None
+        run.sigma = self._spread(run.chunk, batch) if self.config.conformal.spread != "none" else None
         self.intervals.record(run.chunk_step, run.chunk[0], sigma=run.sigma)
 
     # -------------------------------------------------------- normalised scores
@@ -220,24 +220,23 @@ class ConformalPolicy(PreTrainedPolicy):
         if spread == "overlap" and not getattr(base, "n_action_steps", 1) < self.config.chunk_length:
             raise ValueError("conformal.spread=overlap needs overlapping chunks: n_action_steps < chunk_size")
 
-    def _spread(self, chunk: np.ndarray) -> np.ndarray:
+    def _spread(self, chunk: np.ndarray, batch: dict[str, Tensor] | None = None) -> np.ndarray:
         """sigma (rows, D) for the chunk just predicted (batch element 0), floored."""
         if chunk.shape[0] != 1:
             raise ValueError("normalised scores (conformal.spread) take one environment at a time")
         settings = self.config.conformal
         if settings.spread == "samples":
-            sigma = self._sample_spread(chunk.shape[1])
+            sigma = self._sample_spread(chunk.shape[1], batch)
         else:
             sigma = self._overlap_spread(chunk[0])
         return np.maximum(sigma, settings.spread_floor)
 
     @torch.no_grad()
-    def _sample_spread(self, rows: int) -> np.ndarray:
+    def _sample_spread(self, rows: int, batch: dict[str, Tensor] | None = None) -> np.ndarray:
         """Std of N seeded Diffusion samples from the same observation history, one batched
         call of the base's sampler (N extra denoising passes, batched)."""
         n = self.config.conformal.spread_samples
-        queues = self.base._queues
-        history = {k: torch.stack(list(q), dim=1) for k, q in queues.items() if k != ACTION and len(q) > 0}
+        history = self._observation_history(batch)
         tiled = {k: v.repeat_interleave(n, dim=0) for k, v in history.items()}
         base = self.config.base
         generator = torch.Generator().manual_seed(int(self._run.recording_step or 0))
@@ -250,6 +249,24 @@ class ConformalPolicy(PreTrainedPolicy):
         finally:
             torch.set_rng_state(rng_state)
         return self.to_real_units(samples)[:, :rows].std(axis=0)
+
+    def _observation_history(self, batch: dict[str, Tensor] | None) -> dict[str, Tensor]:
+        """The observation history the Diffusion base just sampled from: its queues when
+        select_action filled them, else (predict_action_chunk on a batch of stacked
+        observations, lerobot's offline mode) the batch itself, read as Diffusion reads it."""
+        queues = self.base._queues
+        if any(len(q) > 0 for q in queues.values()):
+            return {k: torch.stack(list(q), dim=1) for k, q in queues.items() if k != ACTION and len(q) > 0}
+        if batch is None:
+            raise ValueError("conformal.spread=samples: no observation history (empty queues and no batch)")
+        history = {k: v for k, v in batch.items() if k != ACTION and isinstance(v, Tensor)}
+        image_keys = list(self.config.base.image_features)
+        if image_keys:
+            for key in image_keys:
+                if history[key].ndim == 4:
+                    history[key] = history[key].unsqueeze(1)
+            history[OBS_IMAGES] = torch.stack([history[key] for key in image_keys], dim=-4)
+        return history
 
     def _overlap_spread(self, chunk: np.ndarray) -> np.ndarray:
         """Std, per future step, of this chunk's prediction and those that earlier chunks
@@ -386,15 +403,14 @@ class ConformalPolicy(PreTrainedPolicy):
             label = np.asarray(expert_action, dtype=np.float64)
             if label.shape == (1, self.action_dim):
                 label = label[0]
-        offset = self._offset
+        covered = None
+        if label is not None and label.shape == (self.action_dim,) and np.isfinite(label).all():
+            # Whether the label lay in the interval shown for this step, as contains() tests
+            # it (clamped at the prediction when a quantile is below 0), before it moves.
+            covered = self.intervals.contains(self.current_interval(), 0, label)
         result = self.intervals.observe(self._run.last_step, label, p)  # validates, then updates
         self._run.observed_step = self._run.last_step
         self._run.cache = {}
-        covered = None
-        if label is not None:
-            # The executed step is horizon `offset` of the current chunk; its trackers erred
-            # exactly where the label fell outside that step's interval.
-            covered = not (result["signed_err"][offset].any() or result["norm_err"][offset].any())
         return {"covered": covered, "horizons": result["horizons"]}
 
     # ----------------------------------------------------------- persistence

@@ -1,0 +1,84 @@
+"""Intervals a user can trust: labels that cannot be scored are refused with no state change,
+settings the intervals cannot follow are refused up front, `covered` means what contains()
+says, and normalised scores work outside select_action too."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import tiny_act_config
+from lerobot_conformal.intervals import ChunkIntervals, ScoreGroup
+from lerobot_conformal.policies.conformal import ConformalConfig, ConformalSettings
+from test_conformal_policy import load_bare, observations, wrapped
+
+
+@pytest.mark.parametrize("groups", [None, [ScoreGroup("position", [0, 1], "norm"), ScoreGroup("yaw", [2], "signed")]],
+                         ids=["signed", "norm+signed"])  # fmt: skip
+def test_a_label_whose_residual_overflows_is_refused_and_changes_nothing(groups):
+    intervals = ChunkIntervals(3, 4, groups)
+    for t in range(3):
+        intervals.record(t, np.zeros((4, 3)) + (-1e308 if t == 2 else 0.0))
+    intervals.observe(0, np.zeros(3), 0.5)  # some state to keep
+    before = {k: v.copy() for k, v in intervals.state_dict().items()}
+    history = (intervals._history_pred.copy(), intervals._history_step.copy(), intervals._history_rows.copy())
+    with pytest.raises(ValueError, match="cannot be scored.*horizon"):
+        intervals.observe(2, np.array([1e308, 0.0, 0.0]), 0.5)  # finite label, infinite residual
+    after = intervals.state_dict()
+    assert all(np.array_equal(before[k], after[k]) for k in before)  # q, counters, windows
+    assert all(np.array_equal(a, b) for a, b in zip(history, (intervals._history_pred, intervals._history_step, intervals._history_rows)))
+
+
+def test_a_horizon_shorter_than_the_executed_steps_is_refused():
+    base = tiny_act_config(chunk_size=5, n_action_steps=5)
+    base.input_features, base.output_features = {}, {}
+    with pytest.raises(ValueError, match="n_action_steps=5.*conformal.horizon >= 5"):
+        ConformalConfig.from_base(base, conformal=ConformalSettings(horizon=3))
+    ConformalConfig.from_base(base, conformal=ConformalSettings(horizon=5))  # enough
+
+
+def test_act_temporal_ensembling_is_refused():
+    base = tiny_act_config(chunk_size=5, n_action_steps=1, temporal_ensemble_coeff=0.01)
+    with pytest.raises(ValueError, match="temporal_ensemble_coeff"):
+        ConformalConfig.from_base(base)
+
+
+def test_covered_agrees_with_contains_when_a_quantile_is_below_zero(tiny_act_checkpoint):
+    """q < 0 clamps the interval at the prediction; a label exactly there is inside it."""
+    policy, pre, _ = wrapped(tiny_act_checkpoint, ConformalSettings(score_groups=[ScoreGroup("position", [0, 1, 2], "norm"),
+                                                                                  ScoreGroup("gripper", [3], "signed")]))  # fmt: skip
+    policy.intervals.set_q0(signed=-0.1, norm=-0.1)
+    policy.reset()
+    obs = next(observations(3, 1))
+    policy.select_action(pre(obs))
+    interval = policy.current_interval()
+    label = interval.prediction[0].copy()
+    assert policy.intervals.contains(interval, 0, label)
+    assert policy.observe(label, 1.0)["covered"] is True
+    policy.select_action(pre(obs))
+    outside = policy.current_interval().prediction[0] + 0.05
+    assert policy.observe(outside, 1.0)["covered"] is False
+
+
+def test_normalised_scores_work_in_predict_action_chunk_outside_select_action(tiny_diffusion_checkpoint):
+    """lerobot's offline mode (a batch of stacked observations, empty queues): the sample
+    spread is drawn from the batch, and the chunk is still exactly the base's."""
+    settings = ConformalSettings(spread="samples", spread_samples=4, q0=0.5, window=None)
+    policy, pre, _ = wrapped(tiny_diffusion_checkpoint, settings)
+    bare, config = load_bare(tiny_diffusion_checkpoint)
+    policy.reset()
+    bare.reset()
+    frames = list(observations(5, config.n_obs_steps))
+    stacked = {k: torch.stack([f[k][0] for f in frames])[None] for k in frames[0]}  # (1, n_obs, D)
+    batch = {k: v for k, v in pre(stacked).items() if k in stacked}
+    assert all(v.shape[:2] == (1, config.n_obs_steps) for v in batch.values())
+    torch.manual_seed(0)
+    ours = policy.predict_action_chunk(dict(batch))
+    torch.manual_seed(0)
+    theirs = bare.predict_action_chunk(dict(batch))
+    assert torch.equal(ours, theirs)
+    sigma = policy._run.sigma
+    assert sigma is not None and sigma.max() > settings.spread_floor
+    lo, hi = policy.last_interval
+    assert np.all(hi >= lo)
