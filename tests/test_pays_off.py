@@ -258,3 +258,27 @@ def test_set_q_with_a_window_scale_restarts_the_step_scale():
     after = tracker.q
     assert after[0] == pytest.approx(1.0 - 0.1 * 2.0 * 0.1)  # B = the new scale, not 100
     assert q[1] - after[1] == pytest.approx(0.1 * 100.0 * 0.1)  # the other kept its window
+
+
+def test_runs_with_a_cache_dir_share_one_base(tmp_path, monkeypatch):
+    """The second run with the same base settings trains nothing and starts from the very
+    same weights; a different base setting gets its own entry."""
+    from safetensors.torch import load_file
+
+    from conftest import small_config
+    from lerobot_conformal.dagger import loop
+
+    policy = dict(demos=4, calibration_demos=2, train_steps=10, chunk_size=5, n_action_steps=1, dim_model=32, cache_dir=str(tmp_path / "cache"))
+    short = dict(rounds=1, episodes_per_round=1, finetune_steps=0, eval_episodes=0)
+    loop.run_dagger(small_config(tmp_path / "a", policy=PolicySource(**policy), **short), progress=False)
+    import lerobot_conformal.training as training
+
+    monkeypatch.setattr(training, "train_policy", lambda **kw: pytest.fail("the cached base was trained again"))
+    loop.run_dagger(small_config(tmp_path / "b", policy=PolicySource(**policy), gate=GateConfig(p_h=0.5, tau_scale=None), **short), progress=False)
+    weights = [load_file(tmp_path / run / "checkpoints" / "initial" / "model.safetensors") for run in ("a", "b")]
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0] if k.startswith("base."))
+    entries = sorted(p.name for p in (tmp_path / "cache").iterdir())
+    assert len(entries) == 1 and (tmp_path / "cache" / entries[0] / "base").is_dir()
+    monkeypatch.undo()
+    loop.run_dagger(small_config(tmp_path / "c", policy=PolicySource(**{**policy, "train_steps": 11}), **short), progress=False)
+    assert len(list((tmp_path / "cache").iterdir())) == 2

@@ -21,12 +21,14 @@ the datasets and keeps everything up to the last finished episode; --resume=true
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import logging
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 import torch
@@ -318,9 +320,7 @@ def prepare_initial_policy(run: Run) -> Path:
     Also sets run.demos = (repo_id, root, episodes) when base demos are available."""
     from lerobot.configs import PreTrainedConfig
 
-    from lerobot_conformal.scripts.demos import DemosConfig, record_demos
     from lerobot_conformal.scripts.wrap import CalibrationSource, PolicyPath, WrapConfig, wrap_checkpoint
-    from lerobot_conformal.training import train_policy
 
     cfg, out = run.cfg, run.out
     initial = out / "checkpoints" / "initial"
@@ -338,25 +338,8 @@ def prepare_initial_policy(run: Run) -> Path:
     cache = base_cache_dir(cfg, base_config)
     home = cache if cache is not None else out
     demos_target = DatasetTarget(repo_id=f"{cfg.dataset.repo_id}_demos", root=str(home / "demos"))
-    if cache is not None and (cache / "base").is_dir():
-        logger.info("base policy and demos from the cache %s", cache)
-        checkpoint = cache / "base"
-    else:
-        shutil.rmtree(home / "demos", ignore_errors=True)  # a cache entry left half-made
-        record_demos(DemosConfig(
-            world=cfg.world, strategy=cfg.shift.before, episodes=n_train + n_calib, images=cfg.images,
-            seed=10_000_000 + cfg.seed, noise=source.demo_noise, dataset=demos_target,
-        ))  # fmt: skip
-        checkpoint = train_policy(
-            dataset_repo_id=demos_target.repo_id, dataset_root=demos_target.resolved_root(),
-            output_dir=_fresh(home / "train_base"), steps=source.train_steps, policy=base_config,
-            batch_size=cfg.batch_size, seed=cfg.seed, episodes=list(range(n_train)),
-        )  # fmt: skip
-        if cache is not None:  # the directory's presence marks the entry complete
-            shutil.copytree(checkpoint, cache / "base.tmp", dirs_exist_ok=True)
-            (cache / "base.tmp").rename(cache / "base")
-            shutil.rmtree(home / "train_base", ignore_errors=True)
-            checkpoint = cache / "base"
+    with _cache_lock(cache):
+        checkpoint = _cached_or_new_base(cfg, source, base_config, cache, home, demos_target, n_train, n_calib)
     run.demos = (demos_target.repo_id, demos_target.resolved_root(), list(range(n_train)))
     calibration = CalibrationSource()
     if n_calib:
@@ -366,6 +349,48 @@ def prepare_initial_policy(run: Run) -> Path:
     if q0 is not None:
         logger.info("split-conformal warm start from %d held-out frames", q0["frames"])
     return initial
+
+
+def _cached_or_new_base(cfg: DaggerConfig, source, base_config, cache: Path | None, home: Path, demos_target: DatasetTarget,
+                        n_train: int, n_calib: int) -> Path:  # fmt: skip
+    """The fresh base's checkpoint: from the cache when it has one, else recorded and trained
+    (into the cache when there is one)."""
+    from lerobot_conformal.scripts.demos import DemosConfig, record_demos
+    from lerobot_conformal.training import train_policy
+
+    if cache is not None and (cache / "base").is_dir():
+        logger.info("base policy and demos from the cache %s", cache)
+        return cache / "base"
+    shutil.rmtree(home / "demos", ignore_errors=True)  # a cache entry left half-made
+    record_demos(DemosConfig(
+        world=cfg.world, strategy=cfg.shift.before, episodes=n_train + n_calib, images=cfg.images,
+        seed=10_000_000 + cfg.seed, noise=source.demo_noise, dataset=demos_target,
+    ))  # fmt: skip
+    checkpoint = train_policy(
+        dataset_repo_id=demos_target.repo_id, dataset_root=demos_target.resolved_root(),
+        output_dir=_fresh(home / "train_base"), steps=source.train_steps, policy=base_config,
+        batch_size=cfg.batch_size, seed=cfg.seed, episodes=list(range(n_train)),
+    )  # fmt: skip
+    if cache is not None:  # the directory's presence marks the entry complete
+        shutil.copytree(checkpoint, cache / "base.tmp", dirs_exist_ok=True)
+        (cache / "base.tmp").rename(cache / "base")
+        shutil.rmtree(home / "train_base", ignore_errors=True)
+        checkpoint = cache / "base"
+    return checkpoint
+
+
+@contextlib.contextmanager
+def _cache_lock(cache: Path | None) -> Iterator[None]:
+    """Runs sharing a cache entry (a benchmark's workers) build it once: the second waits."""
+    if cache is None:
+        yield
+        return
+    with open(cache / ".lock", "w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def check_threshold_source(cfg: DaggerConfig) -> None:
