@@ -83,6 +83,17 @@ def iqt_step(fstate, istate, window_buffer, scores, observed, active, p, params,
 
 
 @njit(cache=True, nogil=True)
+def _update_stays_finite(fstate, params, score, p, i):
+    """Whether tracker i can take `score` at probability p and keep a finite q: the score,
+    the largest step its window could give, and q after it."""
+    if not np.isfinite(score):
+        return False
+    scale = max(fstate[_WINDOW_MAX, i], abs(score)) if params[2] != 0.0 else 1.0
+    step = params[1] * scale / p
+    return np.isfinite(step) and np.isfinite(fstate[_Q, i] + step) and np.isfinite(fstate[_Q, i] - step)
+
+
+@njit(cache=True, nogil=True)
 def observe_chunk(
     signed_f, signed_i, signed_wb, signed_params, norm_f, norm_i, norm_wb, norm_params,
     history_pred, history_sigma, history_step, history_rows, step, label, has_label,
@@ -138,14 +149,15 @@ def observe_chunk(
             norm_scores[glo + g] = np.sqrt(norm_scores[glo + g])
     # Every score of every verified horizon must be finite before any tracker moves (a
     # finite label can still overflow, e.g. 1e308 - (-1e308)): -1 tells the caller to refuse.
+    # The step must stay finite too: a huge finite score at a tiny p overflows lr * B / p.
     if has_label:
         for h in range(n_horizons):
             if is_verified[h]:
                 for i in range(h * 2 * n_signed, (h + 1) * 2 * n_signed):
-                    if not np.isfinite(signed_scores[i]):
+                    if not _update_stays_finite(signed_f, signed_params, signed_scores[i], p[0], i):
                         return -1
                 for i in range(h * n_groups, (h + 1) * n_groups):
-                    if not np.isfinite(norm_scores[i]):
+                    if not _update_stays_finite(norm_f, norm_params, norm_scores[i], p[0], i):
                         return -1
     # One IQT call per run of consecutive verified horizons (their trackers are contiguous):
     # a policy predicting every step verifies horizons 0..m-1, a single run.

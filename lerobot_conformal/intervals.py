@@ -303,15 +303,14 @@ class ChunkIntervals:
         """Per score group (in `group_names` order): whether `label` lies in that group's
         region at row `row` (a signed group: its box; a norm group: its ball)."""
         label = np.asarray(label, dtype=np.float64)
-        pred = interval.prediction[row]
+        inside_dim = (label >= interval.lo[row]) & (label <= interval.hi[row])  # the box, per dim
         inside = np.empty(len(self.groups), dtype=bool)
-        norm_index = {id(g): j for j, g in enumerate(self.norm_groups)}
-        for k, g in enumerate(self.groups):
-            if g.kind == "signed":
-                inside[k] = bool(np.all((label[g.dims] >= interval.lo[row, g.dims]) & (label[g.dims] <= interval.hi[row, g.dims])))
-            else:
-                radius = interval.radius[row, norm_index[id(g)]]
-                inside[k] = bool(np.linalg.norm(label[g.dims] - pred[g.dims]) <= radius + 1e-12)
+        signed_ok = np.ones(len(self.groups), dtype=bool)
+        np.logical_and.at(signed_ok, self._signed_group, inside_dim[self.signed_dims])
+        inside[:] = signed_ok
+        if self.norm_groups:
+            distance = np.sqrt(((label - interval.prediction[row]) ** 2) @ self._membership)
+            inside[self._norm_group] = distance <= interval.radius[row] + 1e-12
         return inside
 
     def _uncertainty_columns(self, spec: UncertaintySpec) -> list[int]:
@@ -403,16 +402,16 @@ class ChunkIntervals:
             self._signed_scores, signed_err, self._norm_scores, norm_err, self._verified,
         )  # fmt: skip
         if m < 0:
-            raise ValueError(f"label at step {step} cannot be scored: {self._non_finite_scores(step)}; no tracker was updated")
+            raise ValueError(f"label at step {step} cannot be scored: {self._non_finite_scores(step, p_value)}; no tracker was updated")
         return {
             "horizons": self._verified[:m, 1].copy(),
             "signed_err": signed_err.reshape(signed.shape),
             "norm_err": norm_err.reshape(norm.shape),
         }
 
-    def _non_finite_scores(self, step: int) -> str:
+    def _non_finite_scores(self, step: int, p: float) -> str:
         """Which (horizon, group) scores of a refused label were not finite (the kernel left
-        them in its score buffers)."""
+        them in its score buffers), or, if all were, that its update would overflow q."""
         signed = self._signed_scores.reshape(self.signed.shape)
         norm = self._norm_scores.reshape(self.norm.shape)
         names, signed_names = [], [self.groups[int(j)].name for j in self._signed_group]
@@ -426,6 +425,9 @@ class ChunkIntervals:
             for j, g in enumerate(self.norm_groups):
                 if not np.isfinite(norm[h, j]):
                     names.append(f"horizon {h} {g.name} = {norm[h, j]}")
+        if not names:
+            largest = max(np.abs(self._signed_scores).max(initial=0.0), np.abs(self._norm_scores).max(initial=0.0))
+            return f"residual scores up to {largest:.3g} at p = {p:g} would move q past the float range"
         return "non-finite residual scores at " + ", ".join(names[:6]) + (f" and {len(names) - 6} more" if len(names) > 6 else "")
 
     # ----------------------------------------------------------- persistence

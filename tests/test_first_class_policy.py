@@ -108,11 +108,22 @@ def test_processors_are_exactly_the_base_types_own(base_type, reach_demos):
 def test_device_and_normalization_set_after_construction_reach_the_base(reach_demos):
     from lerobot.configs.types import NormalizationMode
 
-    cfg = ConformalConfig(base_type="act", base_config=dict(TINY_BASES["act"]))
-    cfg.device = "cpu"
+    cfg = ConformalConfig(base_type="act", base_config=dict(TINY_BASES["act"]), device="cpu")
+    cfg.device = "cuda"  # a string here: no device is needed to see that it is passed on
     cfg.normalization_mapping = {**cfg.normalization_mapping, "ENV": NormalizationMode.MEAN_STD}
-    assert cfg.base.device == "cpu"
+    assert cfg.base.device == "cuda"
     assert cfg.base.normalization_mapping["ENV"] == NormalizationMode.MEAN_STD
+    cfg.input_features = {}
+    assert cfg.base.input_features == {}  # emptied too
+    # the base's own settings: changed in base_config, in place or replaced, they are read anew
+    cfg.base_config["chunk_size"] = 7
+    assert cfg.base.chunk_size == 7
+    cfg.base_config = {**TINY_BASES["act"], "dim_model": 48}
+    assert cfg.base.dim_model == 48 and cfg.base.chunk_size == TINY_BASES["act"]["chunk_size"]
+    # n_obs_steps set on the wrapper reaches a Diffusion base (and its delta indices)
+    diffusion = ConformalConfig(base_type="diffusion", base_config=dict(TINY_BASES["diffusion"]), n_obs_steps=3, device="cpu")
+    assert diffusion.base.n_obs_steps == 3 and len(diffusion.observation_delta_indices) == 3
+    assert ConformalConfig(base_type="diffusion", base_config=dict(TINY_BASES["diffusion"]), device="cpu").n_obs_steps == 2
     # defaults are ACT's own
     from lerobot.policies.act.configuration_act import ACTConfig
 

@@ -30,6 +30,18 @@ def test_a_label_whose_residual_overflows_is_refused_and_changes_nothing(groups)
     assert all(np.array_equal(a, b) for a, b in zip(history, (intervals._history_pred, intervals._history_step, intervals._history_rows)))
 
 
+def test_a_finite_label_whose_update_would_overflow_q_is_refused():
+    """A huge but finite score at a tiny p: lr * B / p overflows; q must not become inf."""
+    intervals = ChunkIntervals(1, 1)
+    intervals.record(0, np.zeros((1, 1)))
+    before = {k: v.copy() for k, v in intervals.state_dict().items()}
+    with pytest.raises(ValueError, match="past the float range"):
+        intervals.observe(0, np.array([5e306]), 1e-3)
+    assert all(np.array_equal(before[k], v) for k, v in intervals.state_dict().items())
+    intervals.observe(0, np.array([0.5]), 0.5)
+    assert np.isfinite(intervals.signed.q).all()
+
+
 def test_a_horizon_shorter_than_the_executed_steps_is_refused():
     base = tiny_act_config(chunk_size=5, n_action_steps=5)
     base.input_features, base.output_features = {}, {}

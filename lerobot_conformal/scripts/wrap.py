@@ -59,6 +59,11 @@ def wrap_checkpoint(cfg: WrapConfig):
     output_dir = Path(cfg.output_dir)
     if output_dir.exists() and any(output_dir.iterdir()):
         raise FileExistsError(f"--output_dir={output_dir} exists and is not empty")
+    if cfg.calibration.repo_id is not None and cfg.conformal.spread != "none":
+        raise ValueError(
+            f"--calibration.* with --conformal.spread={cfg.conformal.spread}: the warm start is computed on raw residuals, "
+            "the trackers follow residual / sigma. Calibrate with --conformal.spread=none, or give --conformal.q0"
+        )
     policy, preprocessor, postprocessor = ConformalPolicy.from_base_checkpoint(cfg.policy.path, cfg.conformal, cfg.device)
     q0 = None
     if cfg.calibration.repo_id is not None:

@@ -9,6 +9,7 @@ delta indices, optimizer and scheduler presets, normalization) is answered by th
 from __future__ import annotations
 
 import copy
+import json
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -119,30 +120,42 @@ class ConformalConfig(PreTrainedConfig):
                 "a conformal policy needs a base policy: create one with `lerobot-conformal-wrap "
                 "--policy.path=<ACT or Diffusion checkpoint>` or ConformalConfig.from_base(...)"
             )
-        base = self.base  # validates base_type and base_config
+        decoded = self._decode_base()  # validates base_type and base_config
+        object.__setattr__(self, "_base_cache", (json.dumps(self.base_config, sort_keys=True, default=str), decoded))
+        if self.n_obs_steps == 1:  # lerobot's default: the base's own setting wins
+            self.n_obs_steps = decoded.n_obs_steps
+        base = self.base
         if not self.normalization_mapping:
             self.normalization_mapping = dict(base.normalization_mapping)
         if not self.input_features:
             self.input_features = copy.deepcopy(base.input_features)
         if not self.output_features:
             self.output_features = copy.deepcopy(base.output_features)
-        self.n_obs_steps = base.n_obs_steps
-        self._check_base_settings(base)
+        self.check_base_settings()
 
-    def _check_base_settings(self, base: PreTrainedConfig) -> None:
+    def __setattr__(self, name: str, value: Any) -> None:
+        super().__setattr__(name, value)
+        if name == "base_config":
+            object.__setattr__(self, "_base_cache", None)  # a new base config: decode anew
+
+    def check_base_settings(self) -> None:
         """Refuse base settings the intervals cannot follow, with what to change."""
+        base = self.base
         executed = int(getattr(base, "n_action_steps", 1) or 1)
         if self.conformal.horizon is not None and self.conformal.horizon < executed:
             raise ValueError(
                 f"conformal.horizon={self.conformal.horizon} is below the base's n_action_steps={executed}: the policy "
                 f"would execute chunk rows that have no interval. Set conformal.horizon >= {executed} (or leave it unset "
-                "to track the whole chunk), or lower the base's n_action_steps"
+                "to track the whole chunk), or lower the base's n_action_steps (in lerobot's scripts: "
+                f"--policy.base_config='{{\"n_action_steps\": {self.conformal.horizon}}}')"
             )
         if getattr(base, "temporal_ensemble_coeff", None) is not None:
             raise ValueError(
                 "the base ACT uses temporal ensembling (temporal_ensemble_coeff is set): it executes a weighted mean of "
-                "overlapping chunks, not the chunk rows the intervals are built around. Set temporal_ensemble_coeff to "
-                "null (and use n_action_steps, or conformal.spread=overlap for a state-dependent spread)"
+                "overlapping chunks, not the chunk rows the intervals are built around. Turn it off (in lerobot's "
+                "scripts: --policy.base_config='{\"temporal_ensemble_coeff\": null}'; for lerobot-conformal-wrap, "
+                "in the checkpoint's config.json) and use n_action_steps, or conformal.spread=overlap for a "
+                "state-dependent spread"
             )
 
     @classmethod
@@ -160,25 +173,29 @@ class ConformalConfig(PreTrainedConfig):
 
     @property
     def base(self) -> PreTrainedConfig:
-        """The base policy's config: decoded from base_config (cached while that dict is the
-        same object), then brought in line with the wrapper's current device, features and
-        normalization mapping on every read. lerobot's make_policy assigns features (and a
-        user or lerobot-train may assign the device) after the config was built; the base,
-        its processors and the wrapper must all see the same values."""
+        """The base policy's config: decoded from base_config (cached while its content is
+        unchanged), then given (copies of) the wrapper's current device, input and output
+        features, normalization mapping and n_obs_steps on every read.
+        lerobot's make_policy assigns features (and a user or lerobot-train the device)
+        after the config was built; the base, its processors and the wrapper must all see
+        the same values. Base-only settings go in base_config."""
+        key = json.dumps(self.base_config, sort_keys=True, default=str)
         cached = getattr(self, "_base_cache", None)
-        if cached is not None and cached[0] is self.base_config:
+        if cached is not None and cached[0] == key:
             base = cached[1]
         else:
             base = self._decode_base()
-            object.__setattr__(self, "_base_cache", (self.base_config, base))
+            object.__setattr__(self, "_base_cache", (key, base))
         if self.device is not None:
             base.device = self.device
-        if self.input_features:
-            base.input_features = self.input_features
-        if self.output_features:
-            base.output_features = self.output_features
+        if self.input_features is not None:
+            base.input_features = dict(self.input_features)
+        if self.output_features is not None:
+            base.output_features = dict(self.output_features)
         if self.normalization_mapping:
-            base.normalization_mapping = self.normalization_mapping
+            base.normalization_mapping = dict(self.normalization_mapping)
+        if self.n_obs_steps:
+            base.n_obs_steps = self.n_obs_steps
         return base
 
     def _decode_base(self) -> PreTrainedConfig:

@@ -83,6 +83,7 @@ class ConformalPolicy(PreTrainedPolicy):
     def __init__(self, config: ConformalConfig, dataset_stats: dict | None = None, **kwargs: Any) -> None:
         super().__init__(config)
         self.config = config
+        config.check_base_settings()  # settings may have changed since the config was built
         base_config = config.base
         base_cls = base_policy_class(config.base_type)
         base_kwargs = {k: v for k, v in kwargs.items() if k in ("dataset_meta",)}
