@@ -19,13 +19,15 @@ _LABELS, _STEPS, _ERRORS, _SLOT = 0, 1, 2, 3  # integer state rows
 
 
 @njit(cache=True, nogil=True)
-def iqt_step(fstate, istate, window_buffer, scores, observed, active, p, params, err_out, start, stop):
+def iqt_step(fstate, istate, window_buffer, scores, observed, active, p, params, err_out, start, stop, issued):
     """One IQT step over flat tracker arrays, in place (see IntermittentQuantileTracker.update).
 
     The one home of the update rule, also called from observe_chunk below.
     Only trackers start..stop-1 take part (one horizon of a chunk is one contiguous range).
     Returns False, before changing anything, if an observed score is not finite.
     observed/active have size n, or size 0 meaning "all". p has size 1 or n (already clamped).
+    issued has size n, or size 0: the quantiles the scores are judged against (err = s >
+    issued[i]: the interval as it was issued, for delayed feedback), else the current q.
     params = (alpha, lr, use_window, decay_power). window_buffer is (k, n), slot-major: trackers
     that label together write one contiguous row (tracker-major cost a cache miss per tracker,
     ~2x slower for 2800 trackers; the rescans it would speed up are rare); istate[_SLOT] is each tracker's next write slot (a wrapped
@@ -33,6 +35,7 @@ def iqt_step(fstate, istate, window_buffer, scores, observed, active, p, params,
     """
     all_observed = observed.shape[0] == 0
     all_active = active.shape[0] == 0
+    use_issued = issued.shape[0] > 0
     for i in range(start, stop):
         if (all_observed or observed[i]) and not np.isfinite(scores[i]):
             return False
@@ -51,7 +54,7 @@ def iqt_step(fstate, istate, window_buffer, scores, observed, active, p, params,
             err_out[i] = False
             continue
         s = scores[i]
-        err = s > q[i]
+        err = s > (issued[i] if use_issued else q[i])
         labels[i] += 1
         if use_window:
             magnitude = abs(s)
@@ -96,8 +99,8 @@ def _update_stays_finite(fstate, params, score, p, i):
 @njit(cache=True, nogil=True)
 def observe_chunk(
     signed_f, signed_i, signed_wb, signed_params, norm_f, norm_i, norm_wb, norm_params,
-    history_pred, history_sigma, history_step, history_rows, step, label, has_label,
-    signed_dims, norm_group_of_dim, p, signed_scores, signed_err, norm_scores, norm_err, verified,
+    history_pred, history_sigma, history_step, history_rows, history_q_signed, history_q_norm, step, label, has_label,
+    signed_dims, norm_group_of_dim, p, signed_scores, signed_err, norm_scores, norm_err, verified, signed_issued, norm_issued,
 ):  # fmt: skip
     """Score one label against every recorded chunk that predicted its step, then run the
     IQT step on the trackers of the horizons they predicted it at, in one compiled call.
@@ -106,7 +109,9 @@ def observe_chunk(
     horizon step - history_step[k] (if below history_rows[k]). Signed trackers are flat
     (H, S, 2) [hi, lo], norm trackers flat (H, G), so one horizon's trackers are one
     contiguous range and only the verified ranges are touched (a queue-based policy verifies
-    one horizon per step). The verified (slot, horizon) pairs go to verified[:m]; returns m,
+    one horizon per step). Each verified horizon is judged against the quantiles that slot's
+    chunk was issued with (history_q_*[slot], copied when it was recorded), not the current
+    ones: the interval the user saw then is what the label verifies. The verified (slot, horizon) pairs go to verified[:m]; returns m,
     or -1, having changed no tracker, when a score is not finite. Without a label the
     verified trackers only count the step.
     """
@@ -133,6 +138,10 @@ def observe_chunk(
         if not has_label:
             continue
         lo, glo = h * 2 * n_signed, h * n_groups
+        for i in range(lo, lo + 2 * n_signed):
+            signed_issued[i] = history_q_signed[slot, i]
+        for i in range(glo, glo + n_groups):
+            norm_issued[i] = history_q_norm[slot, i]
         for j in range(n_signed):
             d = signed_dims[j]
             residual = (label[d] - history_pred[slot, h, d]) / history_sigma[slot, h, d]
@@ -168,8 +177,8 @@ def observe_chunk(
         elif not is_verified[h] and run_start >= 0:
             lo, hi = run_start * 2 * n_signed, h * 2 * n_signed
             glo, ghi = run_start * n_groups, h * n_groups
-            iqt_step(signed_f, signed_i, signed_wb, signed_scores, observed_signed, every, p, signed_params, signed_err, lo, hi)
-            iqt_step(norm_f, norm_i, norm_wb, norm_scores, observed_norm, every, p, norm_params, norm_err, glo, ghi)
+            iqt_step(signed_f, signed_i, signed_wb, signed_scores, observed_signed, every, p, signed_params, signed_err, lo, hi, signed_issued)
+            iqt_step(norm_f, norm_i, norm_wb, norm_scores, observed_norm, every, p, norm_params, norm_err, glo, ghi, norm_issued)
             run_start = -1
     return m
 

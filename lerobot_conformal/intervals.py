@@ -94,6 +94,10 @@ class ChunkInterval:
     radius: np.ndarray  # (H, n_norm_groups): ball radii of the norm groups
     width: np.ndarray  # (H, n_groups): mean width per group (ball: its diameter)
     group_names: list[str] = field(default_factory=list)
+    # With normalised scores: sigma (H, D) and the norm trackers' q (H, n_norm_groups), since
+    # a norm group's region is then the ellipsoid ||(a - a_hat) / sigma|| <= q, not a ball.
+    sigma: np.ndarray | None = None
+    radius_unit: np.ndarray | None = None
 
 
 class ChunkIntervals:
@@ -154,6 +158,8 @@ class ChunkIntervals:
         # Score buffers the chunk kernel reuses (flat, the trackers' layout).
         self._signed_scores = np.zeros(self.signed.size)
         self._norm_scores = np.zeros(self.norm.size)
+        self._signed_issued = np.zeros(self.signed.size)
+        self._norm_issued = np.zeros(self.norm.size)
         self.clear_history()
 
     def _width_matrices(self) -> tuple[np.ndarray, np.ndarray]:
@@ -293,7 +299,9 @@ class ChunkIntervals:
         else:
             radius = np.zeros((n, 0))
         width = (hi - lo) @ self._width_signed + radius @ self._width_norm
-        return ChunkInterval(chunk, lo, hi, radius, width, self.group_names)
+        if sigma is None:
+            return ChunkInterval(chunk, lo, hi, radius, width, self.group_names)
+        return ChunkInterval(chunk, lo, hi, radius, width, self.group_names, sigma=sigma, radius_unit=radius_unit)
 
     def contains(self, interval: ChunkInterval, row: int, label: np.ndarray) -> bool:
         """Whether `label` lies in the interval's region at row `row` (box and balls)."""
@@ -309,8 +317,13 @@ class ChunkIntervals:
         np.logical_and.at(signed_ok, self._signed_group, inside_dim[self.signed_dims])
         inside[:] = signed_ok
         if self.norm_groups:
-            distance = np.sqrt(((label - interval.prediction[row]) ** 2) @ self._membership)
-            inside[self._norm_group] = distance <= interval.radius[row] + 1e-12
+            residual = label - interval.prediction[row]
+            if interval.sigma is None:
+                distance = np.sqrt((residual**2) @ self._membership)
+                inside[self._norm_group] = distance <= interval.radius[row] + 1e-12
+            else:  # the trackers' own region: ||r / sigma|| <= q
+                distance = np.sqrt(((residual / interval.sigma[row]) ** 2) @ self._membership)
+                inside[self._norm_group] = distance <= interval.radius_unit[row] + 1e-12
         return inside
 
     def _uncertainty_columns(self, spec: UncertaintySpec) -> list[int]:
@@ -355,6 +368,9 @@ class ChunkIntervals:
         self._history_sigma = np.ones((self.horizon, self.horizon, self.action_dim))
         self._history_step = np.full(self.horizon, np.iinfo(np.int64).min // 2, dtype=np.int64)
         self._history_rows = np.zeros(self.horizon, dtype=np.int64)  # rows each chunk predicted
+        # the quantiles each chunk's interval was issued with (flat, the trackers' layout)
+        self._history_q_signed = np.zeros((self.horizon, self.signed.size))
+        self._history_q_norm = np.zeros((self.horizon, self.norm.size))
 
     def record(self, step: int, chunk: np.ndarray, sigma: np.ndarray | None = None) -> None:
         """Remember the chunk predicted at control step `step` (row h is for step + h)."""
@@ -369,6 +385,8 @@ class ChunkIntervals:
             self._history_sigma[slot, :n] = sigma
         self._history_step[slot] = step
         self._history_rows[slot] = n
+        self._history_q_signed[slot] = self.signed._q
+        self._history_q_norm[slot] = self.norm._q
 
     def observe(self, step: int, label: np.ndarray | None, p: float) -> dict[str, Any]:
         """A step's feedback: `label` (the expert's action at `step`, or None if unlabelled)
@@ -397,9 +415,11 @@ class ChunkIntervals:
         m = observe_chunk(
             signed._fstate, signed._istate, signed._window_buffer, signed._params,
             norm._fstate, norm._istate, norm._window_buffer, norm._params,
-            self._history_pred, self._history_sigma, self._history_step, self._history_rows, int(step),
+            self._history_pred, self._history_sigma, self._history_step, self._history_rows,
+            self._history_q_signed, self._history_q_norm, int(step),
             label, has_label, self.signed_dims, self._norm_dim_group, self._p_buffer,
             self._signed_scores, signed_err, self._norm_scores, norm_err, self._verified,
+            self._signed_issued, self._norm_issued,
         )  # fmt: skip
         if m < 0:
             raise ValueError(f"label at step {step} cannot be scored: {self._non_finite_scores(step, p_value)}; no tracker was updated")

@@ -26,6 +26,7 @@ from lerobot_conformal._kernels import _ERRORS, _LABELS, _Q, _SLOT, _STEPS, _WEI
 
 SCHEDULES = ("constant", "decaying")
 _NONE = np.zeros(0, dtype=np.bool_)  # "no mask" for the compiled step
+_NO_THRESHOLD = np.zeros(0)  # "judge against the current q" for the compiled step
 
 
 def _describe_bad_entries(mask: np.ndarray, values: np.ndarray, limit: int = 5) -> str:
@@ -235,7 +236,7 @@ class IntermittentQuantileTracker:
         ok = iqt_step(
             self._fstate, self._istate, self._window_buffer, scores_arr.reshape(n),
             _NONE if obs is None else obs.reshape(n), _NONE if act is None else act.reshape(n),
-            p_flat, self._params, err, 0, n,
+            p_flat, self._params, err, 0, n, _NO_THRESHOLD,
         )  # fmt: skip
         if not ok:
             check_finite("scores", scores_arr, where=obs)

@@ -100,9 +100,11 @@ def test_label_updates_each_horizon_from_the_prediction_made_h_steps_earlier(tin
     expected = np.zeros((H, 4, 2))
     chunks = []
     rng = np.random.default_rng(0)
+    issued = []  # the quantiles each chunk's interval was issued with (when it was predicted)
     for t, obs in enumerate(observations(5, 12)):
         policy.select_action(pre(obs))
         chunks.append(policy.current_interval().prediction.copy())  # rows are steps t, t+1, ...
+        issued.append(expected.copy())
         label = rng.normal(size=4)
         p = 0.5
         result = policy.observe(label, p)
@@ -110,7 +112,7 @@ def test_label_updates_each_horizon_from_the_prediction_made_h_steps_earlier(tin
         for h in range(min(t + 1, H)):
             residual = label - chunks[t - h][h]  # the chunk from step t - h predicted step t at row h
             for side, score in ((0, residual), (1, -residual)):
-                err = score > expected[h, :, side]
+                err = score > issued[t - h][h, :, side]  # judged as issued, moving the current q
                 expected[h, :, side] += lr / p * (err - alpha / 2)
         np.testing.assert_allclose(policy.intervals.signed.q, expected, atol=1e-12)
 

@@ -94,3 +94,60 @@ def test_normalised_scores_work_in_predict_action_chunk_outside_select_action(ti
     assert sigma is not None and sigma.max() > settings.spread_floor
     lo, hi = policy.last_interval
     assert np.all(hi >= lo)
+
+
+def test_with_normalised_scores_contains_tests_the_trackers_own_region():
+    """A norm group with sigma: the tracker covers ||r / sigma|| <= q (an ellipsoid). A label
+    inside the ball of radius q * mean(sigma) but outside the ellipsoid is not covered, and
+    the other way round."""
+    intervals = ChunkIntervals(2, 1, [ScoreGroup("position", [0, 1], "norm")])
+    intervals.set_q0(norm=np.array([[1.0]]))
+    prediction = np.zeros((1, 2))
+    sigma = np.array([[1.0, 0.1]])  # mean 0.55
+    interval = intervals.interval(prediction, sigma=sigma)
+    along_wide = np.array([0.9, 0.0])  # r / sigma = (0.9, 0): inside the ellipsoid, outside the 0.55 ball
+    along_narrow = np.array([0.0, 0.3])  # (0, 3): outside the ellipsoid, inside the ball
+    assert intervals.contains(interval, 0, along_wide)
+    assert not intervals.contains(interval, 0, along_narrow)
+    # ... and what observe() counts as an error agrees
+    intervals.record(0, prediction, sigma=sigma)
+    assert not intervals.observe(0, along_wide, 1.0)["norm_err"][0, 0]
+    intervals.record(1, prediction, sigma=sigma)
+    assert intervals.observe(1, along_narrow, 1.0)["norm_err"][0, 0]
+
+
+def test_tau_scale_with_normalised_scores_is_refused(tmp_path):
+    from lerobot_conformal.dagger.config import DaggerConfig, DeploymentConformal, GateConfig
+
+    with pytest.raises(ValueError, match="tau_scale.*spread"):
+        DaggerConfig(conformal=DeploymentConformal(spread="overlap"), recalibration_every=0, output_dir=tmp_path)
+    DaggerConfig(conformal=DeploymentConformal(spread="overlap"), recalibration_every=0, gate=GateConfig(tau_scale=None), output_dir=tmp_path)
+
+
+def test_every_horizon_is_calibrated_as_issued_under_a_drifting_expert():
+    """The interval issued at step t for step t + h must hold the label at t + h with
+    probability 1 - alpha, for every h, though its label arrives h steps later (when q has
+    moved). A drifting expert (AR(1) offset), labels at p = 0.1, 30 000 steps, a new chunk
+    every step; judged on the trackers' own thresholds at every step (simulation knows
+    every label)."""
+    horizon, steps, alpha, p = 30, 30_000, 0.1, 0.1
+    rng = np.random.default_rng(0)
+    offset = np.zeros(steps)
+    x = 0.0
+    for t in range(steps):
+        x = 0.999 * x + rng.normal(0, 0.05)
+        offset[t] = x
+    labels = offset + rng.normal(0, 0.1, steps)
+    labelled = rng.random(steps) < p
+    intervals = ChunkIntervals(1, horizon, alpha=alpha)
+    miss = np.zeros((steps, horizon), dtype=bool)
+    for t in range(steps):
+        intervals.record(t, np.zeros((horizon, 1)))
+        q = intervals.signed.q[:, 0]  # (H, 2): [hi, lo] as issued now, for steps t..t+H-1
+        future = labels[t : t + horizon]
+        k = len(future)
+        miss[t, :k] = (future > q[:k, 0]) | (-future > q[:k, 1])
+        intervals.observe(t, labels[t : t + 1] if labelled[t] else None, p)
+    counted = steps - np.arange(horizon)  # steps whose target t + h lies inside the stream
+    rate = miss.sum(axis=0) / counted
+    assert np.all(np.abs(rate - alpha) <= 0.02), np.round(rate, 3)

@@ -154,6 +154,11 @@ class DaggerConfig:
             raise ValueError(f"eval_episodes must be >= 0, got {self.eval_episodes}")
         if self.record not in RECORD_MODES:
             raise ValueError(f"record must be one of {RECORD_MODES}, got {self.record!r}")
+        if self.gate.type == "conformal" and self.gate.tau_scale is not None and self.conformal.spread != "none":
+            raise ValueError(
+                f"gate.tau_scale with --conformal.spread={self.conformal.spread}: the warm start it scales is in raw "
+                "units, the normalised intervals are not. Give the threshold: --gate.tau_scale=null --conformal.ask.tau=<width>"
+            )
         if self.gate.type == "conformal" and self.gate.tau_scale is not None and self.policy.path is None and self.policy.calibration_demos == 0:
             raise ValueError(
                 "gate.tau_scale sets tau relative to the split-conformal warm start, which needs held-out demos: "
