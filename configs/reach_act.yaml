@@ -24,7 +24,7 @@ conformal:
   lr: 0.05
   score_groups:
     - {name: position, dims: [0, 1, 2], kind: norm}
-    - {name: yaw, dims: [3], kind: signed}
+    - {name: dim3, dims: [3], kind: signed}  # yaw here; the embedded default names it for both worlds
   uncertainty: {groups: [position], horizon_steps: 5, reduce: mean}
 gate:
   type: conformal
