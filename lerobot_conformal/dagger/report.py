@@ -189,7 +189,7 @@ def plot_report(episodes: list[dict], rounds: list[dict], report: dict, path: Pa
 
     r = [m["round"] for m in rounds]
     ax_r.plot(r, [m["success_rate"] for m in rounds], "o-", label="success rate (deployed, with help)")
-    ax_r.plot(r, [m["coverage"] for m in rounds], "s-", label="coverage (all steps)")
+    ax_r.plot(r, [m["coverage"] for m in rounds], "s-", label="coverage (all steps, every group at once)")
     ax_r.plot(r, [m["query_rate_robot"] for m in rounds], "x-", color="tab:red", label="robot query rate")
     autonomous = [(m["round"], m["autonomous"]) for m in rounds if m.get("autonomous")]
     if report.get("final_autonomous"):
