@@ -74,7 +74,8 @@ class AutonomyEvaluator:
         expert = world.make_expert(strategy)
         successes, followed, errors = [], [], []
         for seed in self.seeds:
-            self.followed_strategy(np.zeros((1, 3)), seed, layout)  # reference paths first: they step the env
+            for reference in world.strategies:  # reference paths first: they step the env
+                self.reference_path(reference, seed, layout)
             obs, _ = world.reset(env, seed, layout)
             policy.reset()
             path, info = [], {}

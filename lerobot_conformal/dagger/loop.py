@@ -74,7 +74,6 @@ class EpisodeResult:
     frames: list[dict] = field(repr=False)
     uncertainty: list[float] = field(repr=False)
     action_error: list[float] = field(repr=False)
-    covered: list[bool] = field(repr=False)
     width: list[float] = field(repr=False)
     sources: list[int] = field(repr=False)
     group_names: list[str] = field(default_factory=list, repr=False)
@@ -111,7 +110,7 @@ class EpisodeResult:
             "queries_robot": int((sources == SOURCE_ROBOT).sum()),
             "queries_human": int((sources == SOURCE_HUMAN).sum()),
             "action_error": float(np.mean(self.action_error)),
-            "coverage": float(np.mean(self.covered)),
+            "coverage": float(np.mean(np.all(self.group_covered, axis=1))),  # every group at once
             "mean_width": float(np.mean(self.width)),
             "group_coverage": self.group_coverage(),
             "uncertainty": [round(u, 5) for u in self.uncertainty],
@@ -132,7 +131,7 @@ def run_episode(
     p_h = cfg.gate.p_h
     p_floor = policy.config.conformal.p_min
     handover_left, control, was_labelled = 0, SOURCE_NONE, False
-    result = EpisodeResult(index, expert.strategy, seed, False, 0, [], [], [], [], [], [], policy.intervals.group_names)
+    result = EpisodeResult(index, expert.strategy, seed, False, 0, [], [], [], [], [], policy.intervals.group_names)
     info: dict = {}
     for t in range(world.max_steps):
         observation = observation_frame(world, env, obs, cfg.images)
@@ -172,7 +171,6 @@ def run_episode(
         was_labelled = labelled
         result.uncertainty.append(u)
         result.action_error.append(float(np.linalg.norm(robot_action - expert_action)))
-        result.covered.append(covered)
         result.group_covered.append(group_covered)
         result.label_probability.append(p_t)
         result.width.append(float(np.mean(hi - lo)))
