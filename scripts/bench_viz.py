@@ -31,10 +31,10 @@ def main() -> None:
     from lerobot_conformal.dagger.config import DaggerConfig, PolicySource
     from lerobot_conformal.dagger.gates import make_gate
     from lerobot_conformal.dagger.loop import fresh_base_config, load_policy, run_episode
+    from lerobot_conformal.envs.demos import DemosConfig, record_demos
     from lerobot_conformal.envs.worlds import get_world
+    from lerobot_conformal.policies.conformal.wrapping import PolicyPath, WrapConfig, wrap_checkpoint
     from lerobot_conformal.recording import DatasetTarget
-    from lerobot_conformal.scripts.demos import DemosConfig, record_demos
-    from lerobot_conformal.scripts.wrap import PolicyPath, WrapConfig, wrap_checkpoint
     from lerobot_conformal.training import train_policy
     from lerobot_conformal.viz import TubeLogger
 

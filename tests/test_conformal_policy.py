@@ -21,7 +21,7 @@ from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from lerobot_conformal.intervals import ScoreGroup, conformal_quantile
 from lerobot_conformal.policies.conformal import ConformalConfig, ConformalSettings
 from lerobot_conformal.policies.conformal.modeling_conformal import ConformalPolicy, action_stats_of
-from lerobot_conformal.scripts.wrap import CalibrationSource, PolicyPath, WrapConfig, wrap_checkpoint
+from lerobot_conformal.policies.conformal.wrapping import CalibrationSource, PolicyPath, WrapConfig, wrap_checkpoint
 
 GROUPS = [ScoreGroup("position", [0, 1, 2], "norm"), ScoreGroup("gripper", [3], "signed")]
 

@@ -26,7 +26,7 @@ TINY_BASES = {
 def reach_demos(tmp_path_factory):
     """A few conformal_reach expert demos (state only), as lerobot-conformal-demos writes them."""
     from lerobot_conformal.recording import DatasetTarget
-    from lerobot_conformal.scripts.demos import DemosConfig, record_demos
+    from lerobot_conformal.envs.demos import DemosConfig, record_demos
 
     root = tmp_path_factory.mktemp("reach") / "demos"
     record_demos(DemosConfig(world="conformal_reach", episodes=4, dataset=DatasetTarget("test/reach", str(root))), progress=False)

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
+from lerobot_conformal.envs.demos import DemosConfig, record_demos
 from lerobot_conformal.envs.reach import ConformalReachEnv
 from lerobot_conformal.envs.shifts import ShiftSchedule
 from lerobot_conformal.envs.worlds import get_world
 from lerobot_conformal.recording import DatasetTarget
-from lerobot_conformal.scripts.demos import DemosConfig, record_demos
 
 
 def rollout(world, env, expert, seed):
