@@ -275,17 +275,6 @@ class IntermittentQuantileTracker:
         }
 
     # ----------------------------------------------------------- persistence
-    def config_dict(self) -> dict[str, Any]:
-        return {
-            "alpha": self.alpha,
-            "lr": self.lr,
-            "shape": list(self.shape),
-            "window": self.window,
-            "p_min": self.p_min,
-            "schedule": self.schedule,
-            "decay_eps": self.decay_eps,
-        }
-
     def state_dict(self) -> dict[str, np.ndarray]:
         """Everything needed to continue exactly: q, q0, counters, window buffers."""
         state = {

@@ -61,9 +61,3 @@ class ShiftSchedule:
         if self.kind == "environment" and episode >= self.at_episode:
             return float(self.layout_offset[0]), float(self.layout_offset[1])
         return 0.0, 0.0
-
-    def is_shifted(self, episode: int) -> bool:
-        """Whether the episode is under the new regime (for reports: the shift's first episode)."""
-        if self.kind == "none":
-            return False
-        return episode >= self.at_episode

@@ -17,6 +17,7 @@ from typing import Any, Callable
 import gymnasium as gym
 import numpy as np
 
+from lerobot_conformal.envs import REACH_GYM_ID  # importing the package registers the gym id
 from lerobot_conformal.envs.experts import PICK_STRATEGIES, REACH_STRATEGIES, PickExpert, ReachExpert
 
 WORLD_NAMES = ("conformal_reach", "panda_pick")
@@ -109,9 +110,7 @@ class World:
 
 
 def _make_reach(images: bool) -> gym.Env:
-    import lerobot_conformal.envs  # noqa: F401  (registers the gym id)
-
-    return gym.make("lerobot_conformal/ConformalReach-v0", obs_type="pixels_agent_pos" if images else "state")
+    return gym.make(REACH_GYM_ID, obs_type="pixels_agent_pos" if images else "state")
 
 
 class SeedGlobalRandom(gym.Wrapper, gym.utils.RecordConstructorArgs):

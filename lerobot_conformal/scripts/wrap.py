@@ -28,7 +28,6 @@ __all__ = ["CalibrationSource", "PolicyPath", "WrapConfig", "main", "wrap_checkp
 def main(cfg: WrapConfig) -> None:
     logging.basicConfig(level=logging.INFO)
     output_dir, policy, q0 = wrap_checkpoint(cfg)
-    names = policy.intervals.group_names
     print(f"wrote conformal checkpoint (base {policy.config.base_type}) to {output_dir}")
     if q0 is None:
         print(f"q0 = {cfg.conformal.q0} for every tracker (no calibration dataset)")
@@ -41,7 +40,6 @@ def main(cfg: WrapConfig) -> None:
         parts = [f"{n}: hi {q0['signed'][h, j, 0]:.4f} lo {q0['signed'][h, j, 1]:.4f}" for j, n in enumerate(signed_names)]
         parts += [f"{n}: radius {q0['norm'][h, j]:.4f}" for j, n in enumerate(norm_names)]
         print(f"  h={h}: " + "; ".join(parts))
-    del names
 
 
 if __name__ == "__main__":

@@ -23,8 +23,9 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from lerobot.configs import PreTrainedConfig
 from lerobot.configs.types import FeatureType
-from lerobot.policies.factory import get_policy_class
+from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.processor import TransitionKey, UnnormalizerProcessorStep, create_transition
 from lerobot.utils.constants import ACTION, OBS_IMAGES
@@ -173,11 +174,6 @@ class ConformalPolicy(PreTrainedPolicy):
         run.last_step = run.step
         run.cache = {}
         return chunk
-
-    def select_action_with_interval(self, batch: dict[str, Tensor], **kwargs: Any) -> tuple[Tensor, ChunkInterval]:
-        """The base's action and the interval of the current chunk from this step on."""
-        action = self.select_action(batch, **kwargs)
-        return action, self.current_interval()
 
     def _call_base(self, method, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
         """Call a base method (None: its predict_action_chunk) with its predict_action_chunk
@@ -454,9 +450,6 @@ class ConformalPolicy(PreTrainedPolicy):
         """Wrap a saved ACT/Diffusion/... checkpoint. Returns (policy, preprocessor,
         postprocessor): the base's processors, whose action statistics the policy also uses
         to express intervals in real units."""
-        from lerobot.configs import PreTrainedConfig
-        from lerobot.policies.factory import make_pre_post_processors
-
         base_config = PreTrainedConfig.from_pretrained(base_path)
         if base_config.type == "conformal":
             raise ValueError(f"{base_path} is already a conformal policy")
