@@ -20,19 +20,27 @@ remote viewer at display_ip:display_port, lerobot's convention).
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from lerobot_conformal.dagger.sources import QuerySource
+from lerobot_conformal.envs.worlds import World, get_world
+from lerobot_conformal.intervals import ScoreGroup
+
 VIZ_MODES = ("save", "spawn", "connect")
 
 
 class TubeLogger:
+    """Logs a deployment's steps to rerun. `groups` are the policy's score groups
+    (`policy.intervals.groups`): a 3-D group named "position" is drawn as the tube."""
+
     def __init__(
         self,
-        world,
-        group_kinds: dict[str, tuple[list[int], str]],
+        world: World,
+        groups: Sequence[ScoreGroup],
         tau: float,
         mode: str = "save",
         path: str | Path | None = None,
@@ -44,8 +52,8 @@ class TubeLogger:
             raise ValueError(f"viz mode must be one of {VIZ_MODES}, got {mode!r}")
         self.world = world
         self.tau = float(tau)
-        position = group_kinds.get("position")
-        self.position = position if position is not None and len(position[0]) == 3 else None
+        position = next((g for g in groups if g.name == "position"), None)
+        self.position = position if position is not None and len(position.dims) == 3 else None
         self.recording = rr.RecordingStream(app_id)
         if mode == "save":
             if path is None:
@@ -77,17 +85,16 @@ class TubeLogger:
         self.recording.log("world/effector", rr.Points3D.from_fields(radii=0.008, colors=[40, 90, 220]), static=True)
         self.recording.log("world/prediction", rr.LineStrips3D.from_fields(radii=0.002, colors=[250, 170, 20]), static=True)
         self.recording.log("world/label", rr.Points3D.from_fields(radii=0.01, colors=[40, 200, 80]), static=True)
-        tube = rr.Ellipsoids3D if self.position is not None and self.position[1] == "norm" else rr.Boxes3D
+        tube = rr.Ellipsoids3D if self.position.kind == "norm" else rr.Boxes3D
         self.recording.log("world/tube", tube.from_fields(colors=[220, 40, 40, 60], fill_mode="solid"), static=True)
 
     @classmethod
-    def from_config(cls, cfg, policy, out: Path) -> TubeLogger:
-        from lerobot_conformal.envs.worlds import get_world
-
-        kinds = {g.name: (list(g.dims), g.kind) for g in policy.intervals.groups}
+    def from_config(cls, cfg, policy, out: Path, world: World | None = None) -> TubeLogger:
+        """The logger of a deployment run (a DaggerConfig): its viz settings, the policy's
+        score groups and tau, `world` (default: the one cfg.world names)."""
         return cls(
-            get_world(cfg.world), kinds, policy.config.conformal.ask.tau, mode=cfg.viz,
-            path=out / "run.rrd", display_ip=cfg.display_ip, display_port=cfg.display_port,
+            world if world is not None else get_world(cfg.world), policy.intervals.groups, policy.config.conformal.ask.tau,
+            mode=cfg.viz, path=out / "run.rrd", display_ip=cfg.display_ip, display_port=cfg.display_port,
         )  # fmt: skip
 
     def _blueprint(self) -> rrb.Blueprint:
@@ -115,7 +122,7 @@ class TubeLogger:
         interval,
         uncertainty: float,
         label: np.ndarray | None,
-        source: int,
+        source: QuerySource | int,
         covered: bool,
         images: dict[str, np.ndarray] | None = None,
     ) -> None:
@@ -133,7 +140,7 @@ class TubeLogger:
         series.setdefault("plots/uncertainty/u", []).append(float(uncertainty))
         series.setdefault("plots/uncertainty/tau", []).append(self.tau)
         series.setdefault("plots/coverage/running", []).append(self._covered / self._steps)
-        for name, flag in (("plots/queries/robot", source == 1), ("plots/queries/human", source == 2)):
+        for name, flag in (("plots/queries/robot", source == QuerySource.ROBOT), ("plots/queries/human", source == QuerySource.HUMAN)):
             series.setdefault(name, []).append(1.0 if flag else float("nan"))
         for d in range(interval.prediction.shape[1]):
             series.setdefault(f"plots/action/dim{d}/prediction", []).append(float(interval.prediction[0, d]))
@@ -150,13 +157,13 @@ class TubeLogger:
             self._scene_episode = episode
         # Buffered like the time series, sent as columns in flush().
         centers, half_sizes = self.tube(effector, interval)
-        dims, _ = self.position
+        dims = self.position.dims
         label_point = effector + np.asarray(label)[dims] * self.world.position_scale if label is not None else None
         self._spatial.append((np.asarray(effector, dtype=np.float64), centers, half_sizes, label_point))
 
     def tube(self, effector: np.ndarray, interval) -> tuple[np.ndarray, np.ndarray]:
         """Centres (the integrated predicted path) and half-sizes (metres) of the tube."""
-        dims, _ = self.position
+        dims = self.position.dims
         scale = self.world.position_scale
         steps = interval.prediction[:, dims] * scale
         centers = effector[None, :] + np.cumsum(steps, axis=0)
@@ -188,8 +195,7 @@ class TubeLogger:
         rec.send_columns("world/effector", indexes=indexes, columns=rr.Points3D.columns(positions=effectors).partition([1] * len(effectors)))
         paths = [np.vstack([e, c]) for e, c in zip(effectors, centers)]
         rec.send_columns("world/prediction", indexes=indexes, columns=rr.LineStrips3D.columns(strips=paths).partition([1] * len(paths)))
-        _, kind = self.position
-        tube = rr.Ellipsoids3D if kind == "norm" else rr.Boxes3D
+        tube = rr.Ellipsoids3D if self.position.kind == "norm" else rr.Boxes3D
         rec.send_columns(
             "world/tube", indexes=indexes,
             columns=tube.columns(centers=np.concatenate(centers), half_sizes=np.concatenate(half_sizes)).partition(lengths),

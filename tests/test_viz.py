@@ -28,7 +28,7 @@ def logged(groups, path, steps=6, horizon=4):
     intervals = ChunkIntervals(4, horizon, groups)
     rng = np.random.default_rng(0)
     intervals.set_q0(signed=rng.uniform(0.05, 0.3, intervals.signed.shape), norm=rng.uniform(0.05, 0.3, intervals.norm.shape))
-    logger = TubeLogger(world, {g.name: (g.dims, g.kind) for g in groups}, tau=0.2, mode="save", path=path)
+    logger = TubeLogger(world, groups, tau=0.2, mode="save", path=path)
     sent = []
     for t in range(steps):
         chunk = rng.uniform(-1, 1, (horizon, 4))
