@@ -388,6 +388,21 @@ class ChunkIntervals:
         self._history_q_signed[slot] = self.signed._q
         self._history_q_norm[slot] = self.norm._q
 
+    def earlier_predictions(self, step: int, rows: int) -> list[list[np.ndarray]]:
+        """What the chunks recorded before control step `step` (and still in the history)
+        predicted for steps step .. step + rows - 1: per step, a list of (D,) action rows in
+        history-slot order (views into the history; empty where no earlier chunk reached)."""
+        predictions: list[list[np.ndarray]] = [[] for _ in range(rows)]
+        for slot in range(self.horizon):
+            start = int(self._history_step[slot])
+            if start >= step or start < step - self.horizon:
+                continue
+            for h in range(rows):
+                j = step + h - start
+                if j < self._history_rows[slot]:
+                    predictions[h].append(self._history_pred[slot, j])
+        return predictions
+
     def observe(self, step: int, label: np.ndarray | None, p: float) -> dict[str, Any]:
         """A step's feedback: `label` (the expert's action at `step`, or None if unlabelled)
         and the probability p that it would be labelled. Updates, for every recorded chunk

@@ -119,6 +119,7 @@ class ConformalPolicy(PreTrainedPolicy):
         self._unnormalizer: UnnormalizerProcessorStep | None = None
         self._run = _EpisodeState()
         self._reset_episode_state()
+        self.chunks_predicted = 0  # the base's forward passes while deploying (a cost figure)
 
     # ------------------------------------------------------------ lerobot API
     def get_optim_params(self) -> Any:
@@ -204,6 +205,7 @@ class ConformalPolicy(PreTrainedPolicy):
         rows = min(real.shape[1], self.intervals.horizon)
         if not np.isfinite(real[:, :rows]).all():
             raise ValueError("the base policy predicted non-finite actions; check its checkpoint and inputs")
+        self.chunks_predicted += 1
         run.chunk = real[:, :rows]
         run.chunk_step = run.recording_step
         run.sigma = self._spread(run.chunk, batch) if self.config.conformal.spread != "none" else None
@@ -268,17 +270,8 @@ class ConformalPolicy(PreTrainedPolicy):
     def _overlap_spread(self, chunk: np.ndarray) -> np.ndarray:
         """Std, per future step, of this chunk's prediction and those that earlier chunks
         still covering that step made for it (a single prediction: 0, then the floor)."""
-        history = self.intervals
-        step = self._run.recording_step
-        predictions = [[row] for row in chunk]
-        for slot in range(history.horizon):
-            start = int(history._history_step[slot])
-            if start >= step or start < step - history.horizon:
-                continue
-            for h in range(chunk.shape[0]):
-                j = step + h - start
-                if j < history._history_rows[slot]:
-                    predictions[h].append(history._history_pred[slot, j])
+        earlier = self.intervals.earlier_predictions(self._run.recording_step, chunk.shape[0])
+        predictions = [[row, *rows] for row, rows in zip(chunk, earlier)]
         return np.stack([np.std(np.stack(p), axis=0) for p in predictions])
 
     # --------------------------------------------------------------- units
@@ -385,7 +378,8 @@ class ConformalPolicy(PreTrainedPolicy):
         later horizons of chunks predicted at earlier steps.
 
         Returns {"covered": whether the label lay in that step's interval (None without a
-        label), "horizons": the horizons updated}. Nothing changes when it raises.
+        label), "group_covered": the same per score group, "horizons": the horizons updated}.
+        Nothing changes when it raises.
         """
         if self._run.last_step is None or self._run.chunk is None:
             raise ValueError("observe() before any prediction: call select_action first")
@@ -400,15 +394,16 @@ class ConformalPolicy(PreTrainedPolicy):
             label = np.asarray(expert_action, dtype=np.float64)
             if label.shape == (1, self.action_dim):
                 label = label[0]
-        covered = None
+        covered = group_covered = None
         if label is not None and label.shape == (self.action_dim,) and np.isfinite(label).all():
-            # Whether the label lay in the interval shown for this step, as contains() tests
-            # it (clamped at the prediction when a quantile is below 0), before it moves.
-            covered = self.intervals.contains(self.current_interval(), 0, label)
+            # Whether the label lay in the interval shown for this step, per score group and
+            # in all (clamped at the prediction when a quantile is below 0), before it moves.
+            group_covered = self.intervals.group_contains(self.current_interval(), 0, label)
+            covered = bool(group_covered.all())
         result = self.intervals.observe(self._run.last_step, label, p)  # validates, then updates
         self._run.observed_step = self._run.last_step
         self._run.cache = {}
-        return {"covered": covered, "horizons": result["horizons"]}
+        return {"covered": covered, "group_covered": group_covered, "horizons": result["horizons"]}
 
     # ----------------------------------------------------------- persistence
     def _sync_buffers_from_trackers(self) -> None:
