@@ -59,7 +59,7 @@ def create_dataset(
 
 def observation_frame(world: World, env, obs: dict[str, Any], images: bool) -> dict[str, np.ndarray]:
     """The observation part of a frame, under the dataset's (and the policy's) feature names."""
-    state, env_state = world.state_observation(obs, env)
+    state, env_state = world.state_observation(env, obs)
     frame = {"observation.state": state, "observation.environment_state": env_state}
     if images:
         for key, image in world.images(obs).items():

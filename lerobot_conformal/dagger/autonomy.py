@@ -53,7 +53,7 @@ class AutonomyEvaluator:
             obs, _ = world.reset(env, seed, layout)
             path = []
             for _ in range(world.max_steps):
-                state, _ = world.state_observation(obs, env)
+                state, _ = world.state_observation(env, obs)
                 path.append(world.effector_position(state))
                 obs, _, terminated, truncated, _ = env.step(expert.act(world.expert_observation(env, obs)))
                 if terminated or truncated:

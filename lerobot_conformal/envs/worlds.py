@@ -1,7 +1,9 @@
 """The worlds our tools run in, behind one small interface.
 
 A `World` makes its gymnasium env (state only or with camera images), its scripted expert,
-resets episodes reproducibly, and names the LeRobotDataset features of its observations:
+resets episodes reproducibly, and names the LeRobotDataset features of its observations;
+each world is a subclass (ReachWorld, PickWorld), made by get_world(name). Observation
+helpers take (env, obs).
 
 - "conformal_reach": our MuJoCo task (reach.py), 10 Hz, 4-D action;
 - "panda_pick": lerobot's gym_hil PandaPickCube (Franka Panda, MuJoCo), 10 Hz, 4-D action
@@ -12,7 +14,7 @@ resets episodes reproducibly, and names the LeRobotDataset features of its obser
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -25,6 +27,8 @@ WORLD_NAMES = ("conformal_reach", "panda_pick")
 
 @dataclass
 class World:
+    """What every world shares; ReachWorld and PickWorld add what differs (get_world makes them)."""
+
     name: str
     task: str  # the dataset's task string
     fps: int
@@ -35,49 +39,40 @@ class World:
     action_dim: int
     robot_type: str
     image_keys: tuple[str, ...]  # camera names when images are on
-    _make: Callable[[bool], gym.Env]
-    _expert: Callable[..., Any]
     action_low: np.ndarray
     action_high: np.ndarray
     position_scale: float  # metres per unit of the xyz action dims (for drawing the tube)
     motion_dims: tuple[int, ...]  # action dims that command motion (DART noise goes there, not on a gripper)
 
+    expert_class: ClassVar[Callable[..., Any]]
+
     def effector_position(self, state: np.ndarray) -> np.ndarray:
         """The end effector's xyz from observation.state."""
-        return np.asarray(state[:3] if self.name == "conformal_reach" else state[-3:], dtype=np.float64)
+        raise NotImplementedError
 
     def scene(self, env_state: np.ndarray) -> dict[str, np.ndarray]:
         """Named scene objects from observation.environment_state (for rerun)."""
-        if self.name == "conformal_reach":
-            return {"goal": env_state[:3], "pillar": env_state[4:8]}
-        return {"cube": env_state[:3]}
+        raise NotImplementedError
 
     def make_env(self, images: bool = False) -> gym.Env:
-        return self._make(images)
+        raise NotImplementedError
 
     def make_expert(self, strategy: str | None = None, **params):
         strategy = strategy or self.strategies[0]
         if strategy not in self.strategies:
             raise ValueError(f"unknown {self.name} strategy {strategy!r}; valid strategies: {list(self.strategies)}")
-        return self._expert(strategy=strategy, **params)
+        return self.expert_class(strategy=strategy, **params)
 
     def reset(self, env: gym.Env, seed: int, layout_offset: tuple[float, float] = (0.0, 0.0)):
         """Reset for one episode, reproducibly from `seed`."""
-        if self.name == "panda_pick":  # seeded through SeedGlobalRandom
-            if layout_offset != (0.0, 0.0):
-                raise ValueError("environment shifts (layout_offset) are only available in conformal_reach")
-            return env.reset(seed=seed)
-        return env.reset(seed=seed, options={"layout_offset": layout_offset})
+        raise NotImplementedError
 
     def expert_observation(self, env: gym.Env, obs: dict[str, Any]) -> dict[str, np.ndarray]:
-        """What the scripted expert reads: the state observation, with privileged simulator
-        state where the image observation lacks it (gym_hil drops the cube position)."""
-        if "environment_state" in obs:
-            return obs
-        inner = env.unwrapped
-        return {**obs, "environment_state": np.asarray(inner._data.sensor("block_pos").data, dtype=np.float32)}
+        """What the scripted expert reads: the state observation (with privileged simulator
+        state where a world's image observation lacks it)."""
+        return obs
 
-    def state_observation(self, obs: dict[str, Any], env: gym.Env) -> tuple[np.ndarray, np.ndarray]:
+    def state_observation(self, env: gym.Env, obs: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
         """(observation.state, observation.environment_state) as float32 arrays."""
         full = self.expert_observation(env, obs)
         return np.asarray(full["agent_pos"], dtype=np.float32), np.asarray(full["environment_state"], dtype=np.float32)
@@ -109,8 +104,52 @@ class World:
         return features
 
 
-def _make_reach(images: bool) -> gym.Env:
-    return gym.make(REACH_GYM_ID, obs_type="pixels_agent_pos" if images else "state")
+@dataclass
+class ReachWorld(World):
+    """conformal_reach: the effector's pose first in the state; goal and pillar in the env
+    state; layout shifts through reset options."""
+
+    expert_class: ClassVar[Callable[..., Any]] = ReachExpert
+
+    def effector_position(self, state: np.ndarray) -> np.ndarray:
+        return np.asarray(state[:3], dtype=np.float64)
+
+    def scene(self, env_state: np.ndarray) -> dict[str, np.ndarray]:
+        return {"goal": env_state[:3], "pillar": env_state[4:8]}
+
+    def make_env(self, images: bool = False) -> gym.Env:
+        return gym.make(REACH_GYM_ID, obs_type="pixels_agent_pos" if images else "state")
+
+    def reset(self, env: gym.Env, seed: int, layout_offset: tuple[float, float] = (0.0, 0.0)):
+        return env.reset(seed=seed, options={"layout_offset": layout_offset})
+
+
+@dataclass
+class PickWorld(World):
+    """panda_pick: the effector's xyz last in gym_hil's state, the cube in the env state
+    (read from the simulator when the image observation drops it); no layout shifts."""
+
+    expert_class: ClassVar[Callable[..., Any]] = PickExpert
+
+    def effector_position(self, state: np.ndarray) -> np.ndarray:
+        return np.asarray(state[-3:], dtype=np.float64)
+
+    def scene(self, env_state: np.ndarray) -> dict[str, np.ndarray]:
+        return {"cube": env_state[:3]}
+
+    def make_env(self, images: bool = False) -> gym.Env:
+        return _make_pick(images)
+
+    def reset(self, env: gym.Env, seed: int, layout_offset: tuple[float, float] = (0.0, 0.0)):
+        if layout_offset != (0.0, 0.0):
+            raise ValueError("environment shifts (layout_offset) are only available in conformal_reach")
+        return env.reset(seed=seed)  # seeded through SeedGlobalRandom
+
+    def expert_observation(self, env: gym.Env, obs: dict[str, Any]) -> dict[str, np.ndarray]:
+        if "environment_state" in obs:
+            return obs
+        inner = env.unwrapped  # gym_hil's image observation has no cube position
+        return {**obs, "environment_state": np.asarray(inner._data.sensor("block_pos").data, dtype=np.float32)}
 
 
 class SeedGlobalRandom(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -155,24 +194,25 @@ def _make_pick(images: bool) -> gym.Env:
     )))
 
 
-_WORLDS = {
-    "conformal_reach": dict(
+_WORLDS: dict[str, tuple[type[World], dict[str, Any]]] = {
+    "conformal_reach": (ReachWorld, dict(
         task="Reach the green pose without touching the red pillar.",
         fps=10, max_steps=100, strategies=REACH_STRATEGIES, state_dim=4, env_state_dim=8, action_dim=4,
-        robot_type="conformal_reach_effector", image_keys=("overview",), _make=_make_reach, _expert=ReachExpert,
+        robot_type="conformal_reach_effector", image_keys=("overview",),
         action_low=np.full(4, -1.0), action_high=np.full(4, 1.0), position_scale=0.03, motion_dims=(0, 1, 2, 3),
-    ),
-    "panda_pick": dict(
+    )),
+    "panda_pick": (PickWorld, dict(
         task="Pick up the cube.",
         fps=10, max_steps=100, strategies=PICK_STRATEGIES, state_dim=18, env_state_dim=3, action_dim=4,
-        robot_type="panda", image_keys=("front", "wrist"), _make=_make_pick, _expert=PickExpert,
+        robot_type="panda", image_keys=("front", "wrist"),
         action_low=np.array([-1.0, -1.0, -1.0, 0.0]), action_high=np.array([1.0, 1.0, 1.0, 2.0]), position_scale=0.025,
         motion_dims=(0, 1, 2),
-    ),
+    )),
 }  # fmt: skip
 
 
 def get_world(name: str) -> World:
     if name not in _WORLDS:
         raise ValueError(f"unknown world {name!r}; valid worlds: {list(WORLD_NAMES)}")
-    return World(name=name, **_WORLDS[name])
+    cls, settings = _WORLDS[name]
+    return cls(name=name, **settings)
