@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import torch
@@ -13,16 +14,11 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION
 
 
-def calibration_pairs(policy, preprocessor, repo_id: str, root: str | Path | None, episodes: list[int] | None, batch_size: int = 32,
-                      progress: bool = True):  # fmt: skip
-    """For every frame of `episodes`, the chunk the ConformalPolicy's base predicts from that
-    frame's observation and the dataset's actions for the same steps (real units).
-
-    Returns (predictions, targets, valid): (N, H, D), (N, H, D), (N, H) bool, valid False
-    where the target runs past the episode's end. H is the policy's tracked horizon.
-    """
-    config = policy.config
-    base_config = config.base
+def dataset_batches(base_config, repo_id: str, root: str | Path | None, episodes: list[int] | None, batch_size: int = 32,
+                    progress: bool = False) -> Iterator[tuple[dict, np.ndarray, np.ndarray, np.ndarray]]:  # fmt: skip
+    """Batches of every frame of `episodes`, loaded as a policy of `base_config` sees them
+    (its observation steps): (raw observation dict, target actions (B, H, D) from the current
+    step on, their padding (B, H) bool, episode index (B,)). H is the policy's chunk."""
     fps = LeRobotDataset(repo_id, root=root, episodes=episodes, video_backend="pyav").meta.fps
     delta = {}
     if base_config.observation_delta_indices is not None:
@@ -34,19 +30,30 @@ def calibration_pairs(policy, preprocessor, repo_id: str, root: str | Path | Non
     # The chunk predict_action_chunk returns starts at the current step: skip the past
     # actions that some policies (Diffusion, n_obs_steps > 1) are trained to predict too.
     start = -int(action_indices[0])
-    horizon = policy.intervals.horizon
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0)
-    predictions, targets, valid = [], [], []
     obs_keys = list(base_config.input_features)
-    for batch in tqdm(loader, desc="calibration", unit="batch", disable=not progress):
-        target = batch[ACTION][:, start : start + horizon].numpy().astype(np.float64)
-        pad = batch[f"{ACTION}_is_pad"][:, start : start + horizon].numpy()
-        observation = {k: batch[k] for k in obs_keys}
+    for batch in tqdm(loader, desc="frames", unit="batch", disable=not progress):
+        target = batch[ACTION][:, start:].numpy().astype(np.float64)
+        pad = batch[f"{ACTION}_is_pad"][:, start:].numpy()
+        yield {k: batch[k] for k in obs_keys}, target, pad, batch["episode_index"].numpy()
+
+
+def calibration_pairs(policy, preprocessor, repo_id: str, root: str | Path | None, episodes: list[int] | None, batch_size: int = 32,
+                      progress: bool = True):  # fmt: skip
+    """For every frame of `episodes`, the chunk the ConformalPolicy's base predicts from that
+    frame's observation and the dataset's actions for the same steps (real units).
+
+    Returns (predictions, targets, valid): (N, H, D), (N, H, D), (N, H) bool, valid False
+    where the target runs past the episode's end. H is the policy's tracked horizon.
+    """
+    horizon = policy.intervals.horizon
+    predictions, targets, valid = [], [], []
+    for observation, target, pad, _ in dataset_batches(policy.config.base, repo_id, root, episodes, batch_size, progress):
         with torch.no_grad():
             policy.base.reset()  # offline mode: predict from the batch, not from queues
             chunk = policy.base.predict_action_chunk(preprocessor(observation))
         real = policy.to_real_units(chunk)[:, :horizon]
-        rows = min(real.shape[1], target.shape[1])
+        rows = min(real.shape[1], target.shape[1], horizon)
         predictions.append(real[:, :rows])
         targets.append(target[:, :rows])
         valid.append(~pad[:, :rows])

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -103,4 +104,76 @@ def image_shape_of(world: World, env, images: bool, seed: int = 0) -> tuple[int,
     return tuple(int(s) for s in first.shape)
 
 
-__all__ = ["DatasetTarget", "create_dataset", "image_shape_of", "make_frame", "observation_frame", "policy_batch", "push"]
+# ------------------------------------------------------------------ deployment episodes
+def deployment_features(action_dim: int) -> dict[str, dict]:
+    """Per-frame features of deployment episodes, beyond the world's observation/action."""
+    vector = {"dtype": "float32", "shape": (action_dim,), "names": None}
+    scalar = {"dtype": "float32", "shape": (1,), "names": None}
+    flag = {"dtype": "bool", "shape": (1,), "names": None}
+    return {
+        "intervention": dict(flag),  # as lerobot's dagger strategy names it
+        "policy_action": dict(vector),  # what the policy would have done (real units)
+        "interval_lo": dict(vector),  # its interval for the executed step
+        "interval_hi": dict(vector),
+        "uncertainty": dict(scalar),  # u_t
+        "query_source": {"dtype": "int64", "shape": (1,), "names": None},  # a QuerySource: 0 none, 1 robot, 2 human
+        "label_probability": dict(scalar),  # p_t
+        "robot_query_probability": dict(scalar),  # p_r
+        "covered": dict(flag),  # the expert's action lay in the interval (known at every step in sim)
+        "episode_success": dict(flag),
+    }
+
+
+def intervened_segments(frames: list[dict]) -> list[list[dict]]:
+    """Consecutive runs of intervened frames (each becomes one training episode, so action
+    chunks never span a hand-back)."""
+    segments, current = [], []
+    for frame in frames:
+        if bool(frame["intervention"][0]):
+            current.append(frame)
+        elif current:
+            segments.append(current)
+            current = []
+    if current:
+        segments.append(current)
+    return segments
+
+
+BASE_KEYS = ("action", "task")
+
+
+def base_frame(frame: dict) -> dict:
+    """The frame restricted to the world's base features (what the policy trains on)."""
+    return {k: v for k, v in frame.items() if k.startswith("observation.") or k in BASE_KEYS}
+
+
+def open_dataset(world: World, target: DatasetTarget, images: bool, image_shape, extra: dict | None, resume: bool):
+    """The dataset at the target: resumed when `resume` and it exists, else created."""
+    if resume and target.resolved_root().exists():
+        return LeRobotDataset.resume(target.repo_id, root=target.resolved_root())
+    return create_dataset(world, target, images, image_shape, extra)
+
+
+def copy_demos(source_repo_id: str, source_root: Path, episodes: list[int], dataset) -> int:
+    """Copy base demos into the training dataset (same features), episode by episode."""
+    demos = LeRobotDataset(source_repo_id, root=source_root, episodes=episodes, video_backend="pyav")
+    keys = [k for k in dataset.features if k.startswith("observation.") or k == "action"]
+    current, copied = None, 0
+    for i in tqdm(range(len(demos)), desc="copy demos", unit="frame"):
+        item = demos[i]
+        episode = int(item["episode_index"])
+        if current is not None and episode != current:
+            dataset.save_episode()
+            copied += 1
+        current = episode
+        frame = {"task": item["task"]}
+        for key in keys:
+            value = item[key]
+            if key.startswith("observation.images."):  # CHW float in [0, 1] -> HWC uint8
+                value = (value.permute(1, 2, 0).clamp(0, 1) * 255).round().to(torch.uint8)
+            frame[key] = value.numpy()
+        dataset.add_frame(frame)
+    if current is not None:
+        dataset.save_episode()
+        copied += 1
+    return copied

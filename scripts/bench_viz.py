@@ -29,8 +29,9 @@ def main() -> None:
     datasets.disable_progress_bars()
     torch.set_num_threads(1)
     from lerobot_conformal.dagger.config import DaggerConfig, PolicySource
-    from lerobot_conformal.dagger.gates import make_gate
-    from lerobot_conformal.dagger.loop import fresh_base_config, load_policy, run_episode
+    from lerobot_conformal.dagger.bootstrap import fresh_base_config, load_policy
+    from lerobot_conformal.dagger.episode import EpisodeContext, run_episode
+    from lerobot_conformal.dagger.gates import ConformalGateConfig, GateSetup, make_gate
     from lerobot_conformal.envs.demos import DemosConfig, record_demos
     from lerobot_conformal.envs.worlds import get_world
     from lerobot_conformal.policies.conformal.wrapping import PolicyPath, WrapConfig, wrap_checkpoint
@@ -44,20 +45,22 @@ def main() -> None:
         source = PolicySource(train_steps=30, chunk_size=10, n_action_steps=1)
         checkpoint = train_policy(dataset_repo_id="bench/viz", dataset_root=tmp / "demos", output_dir=tmp / "train",
                                   steps=30, policy=fresh_base_config(source), batch_size=8, num_workers=0)  # fmt: skip
-        cfg = DaggerConfig(images=True, output_dir=tmp / "run")
+        cfg = DaggerConfig(images=True, output_dir=tmp / "run", gate=ConformalGateConfig(tau_scale=None))  # no warm start here
         wrap_checkpoint(WrapConfig(policy=PolicyPath(str(checkpoint)), output_dir=tmp / "conformal", conformal=cfg.conformal))
         policy, pre, post = load_policy(tmp / "conformal")
         world = get_world("conformal_reach")
         env = world.make_env(images=True)
         expert = world.make_expert("left")
-        gate = make_gate("conformal", policy.config.conformal.ask)
+        gate = make_gate(cfg.gate)
+        gate.prepare(GateSetup(policy=policy, preprocessor=pre, directory=tmp / "gate", seed=0, batch_size=8, finetune_steps=0))
         logger = TubeLogger.from_config(DaggerConfig(images=True, viz="save", output_dir=tmp), policy, tmp)
         times = {"off": [], "on": []}
         steps = {"off": 0, "on": 0}
         for episode in range(2 * args.episodes + 2):
             mode = "on" if episode % 2 else "off"
             start = time.perf_counter()
-            result = run_episode(policy, pre, post, world, env, expert, gate, cfg, episode // 2, 0, logger if mode == "on" else None)
+            run = EpisodeContext(policy, pre, post, world, env, expert, gate, cfg, logger if mode == "on" else None)
+            result = run_episode(run, episode // 2, 0)
             if episode >= 2:  # the first pair warms up
                 times[mode].append((time.perf_counter() - start) / result.steps)
                 steps[mode] += result.steps

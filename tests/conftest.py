@@ -109,7 +109,8 @@ def small_config(out, **overrides):
     """A deployment run small enough for the tests: tiny ACT, 2 rounds x 2 episodes, a
     sudden shift at episode 2, 2 autonomous evaluation episodes, recency-weighted fine-tune,
     a re-warm-start after it."""
-    from lerobot_conformal.dagger.config import DaggerConfig, DeploymentConformal, ExpertShift, GateConfig, PolicySource
+    from lerobot_conformal.dagger.config import DaggerConfig, DeploymentConformal, ExpertShift, PolicySource
+    from lerobot_conformal.dagger.gates import ConformalGateConfig
     from lerobot_conformal.policies.conformal.configuration_conformal import AskRule
 
     kwargs = dict(
@@ -117,7 +118,7 @@ def small_config(out, **overrides):
         shift=ExpertShift(kind="sudden", before="left", after="right", at_episode=2),
         policy=PolicySource(demos=8, calibration_demos=2, train_steps=60, chunk_size=5, n_action_steps=1, dim_model=32),
         conformal=DeploymentConformal(ask=AskRule(rule="hard", tau=1.5)),
-        gate=GateConfig(type="conformal", p_h=0.2, handover_steps=1, tau_scale=None),
+        gate=ConformalGateConfig(p_h=0.2, handover_steps=1, tau_scale=None),
         rounds=2,
         episodes_per_round=2,
         finetune_steps=5,

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import json
 
+import draccus
 import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
 
 from conftest import small_config
-from lerobot_conformal.dagger.config import DaggerConfig, ExpertShift, GateConfig
+from lerobot_conformal.dagger.config import DaggerConfig, ExpertShift
+from lerobot_conformal.dagger.gates import ConformalGateConfig
 from lerobot_conformal.dagger.loop import run_dagger
 from lerobot_conformal.policies.conformal.configuration_conformal import AskRule
 
@@ -106,7 +108,7 @@ def test_resume_after_an_interruption_inside_the_loop(tmp_path, monkeypatch):
     original_episode = loop.run_episode
 
     def interrupted_in_episode_two(*args, **kwargs):
-        index, expert = args[8], args[5]
+        index, expert = args[1], args[0].expert
         if index == 2:  # a Ctrl-C five steps into the third deployment episode
             calls = {"n": 0}
             act = expert.act
@@ -138,14 +140,14 @@ def test_resume_after_an_interruption_inside_the_loop(tmp_path, monkeypatch):
 
 def test_bad_settings_fail_before_anything_runs(tmp_path):
     with pytest.raises(ValueError, match="p_h"):
-        GateConfig(p_h=1.5)
+        ConformalGateConfig(p_h=1.5)
     with pytest.raises(ValueError, match="tau"):
         AskRule(tau=-1.0)
     with pytest.raises(ValueError, match="unknown strategy 'under'"):
         run_dagger(small_config(tmp_path / "x", shift=ExpertShift(before="under")), progress=False)
     assert not (tmp_path / "x").exists()
-    with pytest.raises(ValueError, match="gate.type"):
-        GateConfig(type="oracle")
+    with pytest.raises(Exception, match="oracle"):
+        draccus.decode(DaggerConfig, {"gate": {"type": "oracle"}})
 
 
 @pytest.mark.slow

@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from lerobot_conformal.dagger.autonomy import EVAL_SEED_BASE, AutonomyEvaluator, path_distance
-from lerobot_conformal.dagger.config import DaggerConfig, ExpertShift, GateConfig, PolicySource
+from lerobot_conformal.dagger.config import DaggerConfig, ExpertShift, PolicySource
+from lerobot_conformal.dagger.gates import ConformalGateConfig, HumanGateConfig
 from lerobot_conformal.dagger.loop import recency_weights
 from lerobot_conformal.envs.worlds import get_world
 from lerobot_conformal.training import WeightedEpisodeSampler, _weighted_sampling
@@ -95,8 +96,8 @@ def test_tau_scale_without_a_warm_start_is_refused_before_anything_is_written(tm
     with pytest.raises(ValueError, match="calibration_demos"):
         DaggerConfig(policy=PolicySource(calibration_demos=0), output_dir=tmp_path / "x")
     # with an explicit tau, or a gate that has no threshold, it is accepted
-    DaggerConfig(policy=PolicySource(calibration_demos=0), gate=GateConfig(tau_scale=None), output_dir=tmp_path / "x")
-    DaggerConfig(policy=PolicySource(calibration_demos=0), gate=GateConfig(type="human"), output_dir=tmp_path / "x")
+    DaggerConfig(policy=PolicySource(calibration_demos=0), gate=ConformalGateConfig(tau_scale=None), output_dir=tmp_path / "x")
+    DaggerConfig(policy=PolicySource(calibration_demos=0), gate=HumanGateConfig(), output_dir=tmp_path / "x")
     # a plain ACT checkpoint is wrapped without calibration data: refused up front
     cfg = DaggerConfig(policy=PolicySource(path=str(tiny_act_checkpoint)), output_dir=tmp_path / "y")
     with pytest.raises(ValueError, match="lerobot-conformal-wrap"):
@@ -111,11 +112,12 @@ def test_each_round_is_scored_against_its_own_expert():
     assert env_shift.regime(0) == ("left", (0.0, 0.0)) and env_shift.regime(2)[1] != (0.0, 0.0)
 
 
-def test_the_policy_replans_before_acting_once_the_expert_has_acted(small_run):
+def test_the_policy_replans_before_acting_once_the_expert_has_acted(small_run, tmp_path):
     """With queued actions (n_action_steps > 1), a label hands control to the expert; at the
     next step the policy must drop its queue before it predicts, whoever then acts."""
-    from lerobot_conformal.dagger.gates import make_gate
-    from lerobot_conformal.dagger.loop import load_policy, run_episode
+    from lerobot_conformal.dagger.bootstrap import load_policy
+    from lerobot_conformal.dagger.episode import EpisodeContext, run_episode
+    from lerobot_conformal.dagger.gates import GateSetup, make_gate
 
     cfg, _ = small_run
     policy, pre, post = load_policy(cfg.output_dir / "checkpoints" / "initial")
@@ -135,7 +137,9 @@ def test_the_policy_replans_before_acting_once_the_expert_has_acted(small_run):
     world = get_world(cfg.world)
     env = world.make_env(False)
     try:
-        result = run_episode(policy, pre, post, world, env, world.make_expert("left"), make_gate("conformal", cfg.conformal.ask), cfg, 0)
+        gate = make_gate(cfg.gate)
+        gate.prepare(GateSetup(policy=policy, preprocessor=pre, directory=tmp_path, seed=0, batch_size=8, finetune_steps=0))
+        result = run_episode(EpisodeContext(policy, pre, post, world, env, world.make_expert("left"), gate, cfg), 0)
     finally:
         env.close()
     labelled = np.array(result.sources) > 0
@@ -240,7 +244,9 @@ def test_recalibrate_moves_every_tracker_or_none_and_keeps_the_counters():
 def test_fine_tune_weights_zero_the_held_out_segments_of_the_round():
     from lerobot_conformal.dagger.loop import finetune_weights
 
-    state = {"train_rounds": [-1, -1, 0, 0, 1], "heldout": {"0": [3]}}
+    from lerobot_conformal.dagger.state import RunState
+
+    state = RunState("conformal_reach", "conformal", "live", train_rounds=[-1, -1, 0, 0, 1], heldout={"0": [3]})
     np.testing.assert_allclose(finetune_weights(state, 5, 0, 1.0), [1, 1, 1, 0, 1])
     assert finetune_weights(state, 5, 1, 1.0) is None  # round 1 held nothing out: uniform
     np.testing.assert_allclose(finetune_weights(state, 5, 0, 0.5), [0.5, 0.5, 1, 0, 1])  # no negative age
@@ -271,10 +277,10 @@ def test_runs_with_a_cache_dir_share_one_base(tmp_path, monkeypatch):
     policy = dict(demos=4, calibration_demos=2, train_steps=10, chunk_size=5, n_action_steps=1, dim_model=32, cache_dir=str(tmp_path / "cache"))
     short = dict(rounds=1, episodes_per_round=1, finetune_steps=0, eval_episodes=0)
     loop.run_dagger(small_config(tmp_path / "a", policy=PolicySource(**policy), **short), progress=False)
-    import lerobot_conformal.training as training
+    from lerobot_conformal.dagger import bootstrap
 
-    monkeypatch.setattr(training, "train_policy", lambda **kw: pytest.fail("the cached base was trained again"))
-    loop.run_dagger(small_config(tmp_path / "b", policy=PolicySource(**policy), gate=GateConfig(p_h=0.5, tau_scale=None), **short), progress=False)
+    monkeypatch.setattr(bootstrap, "train_policy", lambda **kw: pytest.fail("the cached base was trained again"))
+    loop.run_dagger(small_config(tmp_path / "b", policy=PolicySource(**policy), gate=ConformalGateConfig(p_h=0.5, tau_scale=None), **short), progress=False)
     weights = [load_file(tmp_path / run / "checkpoints" / "initial" / "model.safetensors") for run in ("a", "b")]
     assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0] if k.startswith("base."))
     entries = sorted(p.name for p in (tmp_path / "cache").iterdir())

@@ -5,7 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from lerobot_conformal.dagger.gates import GATE_TYPES
+import lerobot_conformal.dagger.baselines  # noqa: F401  (registers the model-based gates)
+from lerobot_conformal.dagger.gates import ConformalGateConfig, GateConfig
 from lerobot_conformal.envs.shifts import ShiftSchedule
 from lerobot_conformal.intervals import ScoreGroup
 from lerobot_conformal.policies.conformal.configuration_conformal import ConformalSettings
@@ -52,27 +53,6 @@ class PolicySource:
             raise ValueError(f"policy.calibration_demos must be >= 0, got {self.calibration_demos}")
 
 
-@dataclass
-class GateConfig:
-    type: str = "conformal"  # "conformal" (ConformalDAgger) or "human" (HG-DAgger)
-    p_h: float = 0.2  # probability per step that the (simulated) human steps in on their own (the paper's minimum)
-    handover_steps: int = 1  # once the expert takes over it keeps control this many steps
-    # Scale-free threshold: tau = tau_scale x u_t of the warm-started intervals (what the
-    # policy's uncertainty is on held-out demos of the strategy it learned). None: use
-    # --conformal.ask.tau as given.
-    tau_scale: float | None = 3.0
-
-    def __post_init__(self) -> None:
-        if self.type not in GATE_TYPES:
-            raise ValueError(f"gate.type must be one of {list(GATE_TYPES)}, got {self.type!r}")
-        if not 0.0 <= self.p_h <= 1.0:
-            raise ValueError(f"gate.p_h must be in [0, 1], got {self.p_h}")
-        if self.handover_steps < 1:
-            raise ValueError(f"gate.handover_steps must be >= 1, got {self.handover_steps}")
-        if self.tau_scale is not None and not self.tau_scale > 0:
-            raise ValueError(f"gate.tau_scale must be > 0 or null, got {self.tau_scale}")
-
-
 # Nested configs carry their defaults as class defaults: draccus builds a nested dataclass
 # from its class when any of its fields is given on the command line, so a default_factory
 # that sets other values would be silently dropped.
@@ -109,7 +89,7 @@ class DaggerConfig:
     shift: ExpertShift = field(default_factory=ExpertShift)
     policy: PolicySource = field(default_factory=PolicySource)
     conformal: DeploymentConformal = field(default_factory=DeploymentConformal)
-    gate: GateConfig = field(default_factory=GateConfig)
+    gate: GateConfig = field(default_factory=ConformalGateConfig)
     rounds: int = 6
     episodes_per_round: int = 20
     finetune_steps: int = 400
@@ -154,15 +134,20 @@ class DaggerConfig:
             raise ValueError(f"eval_episodes must be >= 0, got {self.eval_episodes}")
         if self.record not in RECORD_MODES:
             raise ValueError(f"record must be one of {RECORD_MODES}, got {self.record!r}")
-        if self.gate.type == "conformal" and self.gate.tau_scale is not None and self.conformal.spread != "none":
+        if self.gate.type == "conformal" and self.gate.scales_warm_start and self.conformal.spread != "none":
             raise ValueError(
                 f"gate.tau_scale with --conformal.spread={self.conformal.spread}: the warm start it scales is in raw "
-                "units, the normalised intervals are not. Give the threshold: --gate.tau_scale=null --conformal.ask.tau=<width>"
+                "units, the normalised intervals are not. Give the threshold: --gate.tau=<width>"
             )
-        if self.gate.type == "conformal" and self.gate.tau_scale is not None and self.policy.path is None and self.policy.calibration_demos == 0:
+        if self.gate.type == "conformal" and self.gate.scales_warm_start and self.policy.path is None and self.policy.calibration_demos == 0:
             raise ValueError(
                 "gate.tau_scale sets tau relative to the split-conformal warm start, which needs held-out demos: "
-                "keep --policy.calibration_demos > 0, or give the threshold: --gate.tau_scale=null --conformal.ask.tau=<width>"
+                "keep --policy.calibration_demos > 0, or give the threshold: --gate.tau=<width>"
+            )
+        if self.gate.needs_demos and (self.policy.path is not None or self.policy.calibration_demos == 0):
+            raise ValueError(
+                f"gate.type={self.gate.type} trains its models on the fresh base's demos and held-out demos: "
+                "it needs no --policy.path and --policy.calibration_demos > 0"
             )
         if self.viz not in ("none", "save", "spawn", "connect"):
             raise ValueError(f"viz must be one of none, save, spawn, connect; got {self.viz!r}")

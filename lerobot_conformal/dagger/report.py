@@ -36,9 +36,19 @@ def round_metrics(episodes: list[dict], rounds: int) -> list[dict[str, Any]]:
                 "query_rate_robot": float(sum(e["queries_robot"] for e in eps) / steps.sum()),
                 "strategies": sorted({e["strategy"] for e in eps}),
                 "group_coverage": group_coverage(eps),
+                # Measured cost of deciding: forward passes of the policy and of the gate's own
+                # policies (ensemble members), and time in policy, intervals and gate, per step.
+                "forward_passes_per_step": _per_step(eps, "forward_passes"),
+                "ms_per_step": None if _per_step(eps, "decision_seconds") is None else 1000 * _per_step(eps, "decision_seconds"),
             }
         )
     return metrics
+
+
+def _per_step(episodes: list[dict], key: str) -> float | None:
+    if not all(key in e for e in episodes):
+        return None  # episodes recorded before the figure existed
+    return float(sum(e[key] for e in episodes) / sum(e["steps"] for e in episodes))
 
 
 def group_coverage(episodes: list[dict]) -> dict[str, dict[str, float | None]]:
@@ -67,6 +77,17 @@ def shift_round(cfg) -> int | None:
     return int(cfg.shift.at_episode // cfg.episodes_per_round)
 
 
+def _threshold_text(report: dict, cfg) -> str:
+    if report["tau"] is not None:
+        return f"tau = {report['tau']:.4f} ({cfg.gate.rule})"
+    return "threshold = " + ("-" if report["threshold"] is None else f"{report['threshold']:.4g}")
+
+
+def gate_threshold(run) -> float | None:
+    path = run.gate_dir / "gate_state.json"
+    return json.loads(path.read_text()).get("threshold") if path.exists() else None
+
+
 def write_report(run, cfg, interrupted: bool = False) -> dict:
     episodes = run.episode_summaries()
     rounds = round_metrics(episodes, cfg.rounds)
@@ -81,9 +102,11 @@ def write_report(run, cfg, interrupted: bool = False) -> dict:
     report = {
         "world": cfg.world,
         "gate": cfg.gate.type,
+        "tau": gate_threshold(run) if cfg.gate.type == "conformal" else None,
         "shift": {"kind": cfg.shift.kind, "before": cfg.shift.before, "after": cfg.shift.after, "at_episode": cfg.shift.at_episode},
         "shift_round": shift_round(cfg),
-        "tau": state.get("tau", cfg.conformal.ask.tau),
+        # The gate's threshold as used (conformal: tau on u_t), from its saved state.
+        "threshold": gate_threshold(run),
         "alpha": cfg.conformal.alpha,
         "p_h": cfg.gate.p_h,
         "complete": not interrupted and len(episodes) == cfg.total_episodes,
@@ -100,17 +123,18 @@ def write_report(run, cfg, interrupted: bool = False) -> dict:
         f"# ConformalDAgger run: {cfg.world}, gate `{cfg.gate.type}`",
         "",
         f"Expert shift: {cfg.shift.kind} ({cfg.shift.before} -> {cfg.shift.after} at episode {cfg.shift.at_episode};"
-        f" first shifted round {report['shift_round']}). alpha = {cfg.conformal.alpha}, tau = {report['tau']:.4f}"
-        f" ({cfg.conformal.ask.rule}), p_h = {cfg.gate.p_h}, {cfg.episodes_per_round} episodes per round,"
+        f" first shifted round {report['shift_round']}). alpha = {cfg.conformal.alpha}, {_threshold_text(report, cfg)},"
+        f" p_h = {cfg.gate.p_h}, {cfg.episodes_per_round} episodes per round,"
         f" {cfg.finetune_steps} fine-tuning steps between rounds.",
         "",
-        "| round | success | action error | coverage | mean width | robot queries | human queries | labels | strategies |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| round | success | action error | coverage | mean width | robot queries | human queries | labels | forward passes / step | ms / step | strategies |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for m in rounds:
+        cost = " | ".join("-" if m[k] is None else f"{m[k]:.3f}" for k in ("forward_passes_per_step", "ms_per_step"))
         lines.append(
             f"| {m['round']} | {m['success_rate']:.2f} | {m['action_error']:.4f} | {m['coverage']:.3f} | {m['mean_width']:.4f} | "
-            f"{m['queries_robot']} | {m['queries_human']} | {m['labels']} | {', '.join(m['strategies'])} |"
+            f"{m['queries_robot']} | {m['queries_human']} | {m['labels']} | {cost} | {', '.join(m['strategies'])} |"
         )
     if report["group_coverage"]:
         lines += [
@@ -165,7 +189,8 @@ def plot_report(episodes: list[dict], rounds: list[dict], report: dict, path: Pa
         if shift_step is None and report["shift_round"] is not None and e["round"] >= report["shift_round"]:
             shift_step = offset
         offset += len(u)
-    ax_u.axhline(report["tau"], color="k", ls="--", lw=1, label=f"tau = {report['tau']:.3f}")
+    if report["tau"] is not None:
+        ax_u.axhline(report["tau"], color="k", ls="--", lw=1, label=f"tau = {report['tau']:.3f}")
     if shift_step is not None:
         for ax in (ax_u,):
             ax.axvline(shift_step, color="tab:orange", lw=2, label="expert shift")

@@ -1,0 +1,267 @@
+"""The gates of `--gate.type=NAME`: each rule on hand-made steps, their models' training, and
+every gate end to end (a tiny run, and a resume of a gate with trained models)."""
+
+from __future__ import annotations
+
+import json
+
+import draccus
+import numpy as np
+import pytest
+import torch
+
+from lerobot_conformal.dagger.baselines import (
+    EnsembleGateConfig, LazyGateConfig, SafeGateConfig, ThriftyGateConfig, _transitions_of,
+)  # fmt: skip
+from lerobot_conformal.dagger.config import DaggerConfig
+from lerobot_conformal.dagger.gate_models import MLPHead, train_classifier, train_q_networks
+from lerobot_conformal.dagger.gates import ConformalGateConfig, GateConfig, RandomGateConfig, StepContext, gate_names
+
+ALL_GATES = ["always", "conformal", "ensemble", "human", "lazy", "never", "random", "safe", "thrifty"]
+
+
+def step(features=(0.0, 0.0), prediction=(0.0, 0.0), u=0.0) -> StepContext:
+    batch = {"observation.state": torch.tensor([features], dtype=torch.float32)}
+    prediction = np.asarray(prediction, dtype=np.float64)
+    return StepContext(0, {}, batch, prediction, prediction - 1, prediction + 1, u, None)
+
+
+class Members:
+    """Stands in for EnsembleMembers: fixed member actions (the rule is what is tested)."""
+
+    def __init__(self, actions):
+        self.actions = np.asarray(actions, dtype=np.float64)
+
+    def act(self, observation):
+        return self.actions
+
+    def reset(self):
+        pass
+
+
+def trained_classifier(seed=0) -> MLPHead:
+    """P(safe) high for features[0] < 0, low for > 0."""
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-1, 1, size=(512, 2)).astype(np.float32)
+    head = MLPHead(2)
+    train_classifier(head, x, (x[:, 0] < 0).astype(np.float32), steps=300, seed=seed)
+    return head
+
+
+def test_every_gate_is_a_registered_choice_with_its_own_flags():
+    assert gate_names() == ALL_GATES
+    cfg = draccus.parse(DaggerConfig, args=["--gate.type=thrifty", "--gate.alpha_h=0.05", "--gate.p_h=0.5"])
+    assert isinstance(cfg.gate, ThriftyGateConfig) and (cfg.gate.alpha_h, cfg.gate.p_h) == (0.05, 0.5)
+    # without --gate.type the default gate keeps its own flags
+    cfg = draccus.parse(DaggerConfig, args=["--gate.p_h=0.5", "--gate.tau_scale=2.0"])
+    assert isinstance(cfg.gate, ConformalGateConfig) and cfg.gate.tau_scale == 2.0
+    with pytest.raises(ValueError, match="target_rate"):
+        GateConfig.get_choice_class("human")(target_rate=0.1)  # nothing to calibrate
+    with pytest.raises(ValueError, match="p_h must be 0"):
+        GateConfig.get_choice_class("never")(p_h=0.2)
+
+
+def test_conformal_hard_and_soft_rules_read_u_against_tau():
+    hard = ConformalGateConfig(rule="hard", tau=0.5).build()
+    hard.threshold = 0.5
+    assert hard.query_probability(step(u=0.49)) == 0.0 and hard.query_probability(step(u=0.51)) == 1.0
+    soft = ConformalGateConfig(rule="soft", tau=0.5, beta=0.1).build()
+    soft.threshold = 0.5
+    assert soft.query_probability(step(u=0.5)) == pytest.approx(0.5)
+    assert soft.query_probability(step(u=0.8)) == pytest.approx(1 / (1 + np.exp(-3.0)))
+
+
+def test_target_rate_sets_the_threshold_in_round_0_and_keeps_it_after():
+    gate = ConformalGateConfig(target_rate=0.2).build()
+    scores = np.linspace(0, 1, 101)
+    asked = [gate.query_probability(step(u=u)) for u in scores]
+    assert gate.threshold == pytest.approx(0.8)  # the 0.8 quantile of what it saw
+    assert sum(asked[-20:]) >= 19  # the top fifth asked once calibrated
+    gate.start_round(1)
+    gate.query_probability(step(u=0.0))
+    assert gate.threshold == pytest.approx(0.8)  # frozen after round 0
+    assert RandomGateConfig(target_rate=0.3).build().query_probability(step()) == 0.3
+
+
+def test_safe_asks_where_its_classifier_says_unsafe_and_hands_back_where_safe():
+    gate = SafeGateConfig().build()
+    gate.classifier = trained_classifier()
+    assert gate.query_probability(step(features=(0.8, 0.0))) == 1.0
+    assert gate.query_probability(step(features=(-0.8, 0.0))) == 0.0
+    assert not gate.hand_back(step(features=(0.8, 0.0)), np.zeros(2))
+    assert gate.hand_back(step(features=(-0.8, 0.0)), np.zeros(2))
+
+
+def test_lazy_switches_like_safe_but_hands_back_on_the_measured_discrepancy():
+    gate = LazyGateConfig(return_factor=0.25).build()
+    gate.classifier, gate.tau_safe = trained_classifier(), 0.4
+    assert gate.query_probability(step(features=(0.8, 0.0))) == 1.0
+    # a safe-looking state is not enough: the label must be close to the robot's prediction
+    assert not gate.hand_back(step(features=(-0.8, 0.0), prediction=(0.0, 0.0)), np.array([0.4, 0.0]))  # 0.16 > 0.1
+    assert gate.hand_back(step(features=(0.8, 0.0), prediction=(0.0, 0.0)), np.array([0.3, 0.0]))  # 0.09 < 0.1
+
+
+def test_ensemble_asks_on_doubt_across_its_members():
+    gate = EnsembleGateConfig(members=3, safety=False).build()
+    gate.threshold = 0.01
+    gate.members = Members([[0.0, 0.0], [0.0, 0.0]])
+    agree = step(prediction=(0.0, 0.0))
+    gate.begin_step(agree)
+    assert gate.doubt() == 0.0 and gate.query_probability(agree) == 0.0
+    gate.members = Members([[1.0, 0.0], [-1.0, 0.0]])
+    disagree = step(prediction=(0.0, 0.0))
+    gate.begin_step(disagree)
+    assert gate.doubt() == pytest.approx(np.var([0, 1, -1]) / 2)
+    assert gate.query_probability(disagree) == 1.0
+    assert gate.hand_back(disagree, np.zeros(2))  # hands back after the handover
+
+
+def test_thrifty_novelty_risk_hand_back_and_its_per_episode_refit():
+    gate = ThriftyGateConfig(members=2, alpha_h=0.1).build()
+    gate.members = Members([[0.0, 0.0]])
+    gate.beta_h, gate.beta_r, gate.eps_h, gate.eps_r = 0.01, 0.05, 0.4, 0.5
+    q_value = {"q": 0.9}
+    gate.q_value = lambda features, action: q_value["q"]
+    ctx = step(prediction=(0.0, 0.0))
+    gate.begin_step(ctx)
+    assert gate.query_probability(ctx) == 0.0  # familiar and safe
+    q_value["q"] = 0.3
+    assert gate.query_probability(ctx) == 1.0  # risky: Q of success below eps_H
+    gate.members = Members([[1.0, 1.0]])
+    gate.begin_step(ctx)
+    q_value["q"] = 0.9
+    assert gate.query_probability(ctx) == 1.0  # novel: members disagree
+    assert gate.hand_back(ctx, np.array([0.1, 0.1]))  # close to the label and Q high
+    assert not gate.hand_back(ctx, np.array([0.5, 0.0]))  # 0.25 > beta_R
+    q_value["q"] = 0.45
+    assert not gate.hand_back(ctx, np.array([0.1, 0.1]))  # Q below eps_R
+    gate.on_episode_end(success=False)
+    for k in range(20):  # an episode of scores: the thresholds refit to it
+        gate._step_actions = np.array([[0.0, 0.0], [0.0, k / 10]])
+        q_value["q"] = k / 20
+        gate.query_probability(ctx)
+        gate.end_step(ctx, np.zeros(2), None, 0)
+    gate.on_episode_end(success=True)
+    doubts = [np.var([0, k / 10]) / 2 for k in range(20)]
+    assert gate.beta_h == pytest.approx(np.quantile(doubts, 0.9))
+    assert gate.eps_r == pytest.approx(np.median([k / 20 for k in range(20)]))
+    assert len(gate.transitions["features"]) == 20 and gate.transitions["rewards"][-1] == 1.0
+
+
+def test_classifier_and_q_training_change_the_weights_and_learn():
+    head = MLPHead(2)
+    before = [p.detach().clone() for p in head.parameters()]
+    trained = trained_classifier()
+    assert trained.predict(np.array([[-0.8, 0.0]]))[0] > 0.8 and trained.predict(np.array([[0.8, 0.0]]))[0] < 0.2
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-1, 1, size=(64, 2)).astype(np.float32)
+    train_classifier(head, x, np.ones(64, dtype=np.float32), steps=20, seed=0)
+    assert any(not torch.equal(a, b) for a, b in zip(before, head.parameters()))
+    # Q: two 10-step episodes with the same actions, one succeeds: Q is higher along it
+    features = np.concatenate([np.full((10, 1), 1.0), np.full((10, 1), -1.0)]).astype(np.float32)
+    actions = np.zeros((20, 1), dtype=np.float32)
+    episode = np.repeat([0, 1], 10)
+    ok = _transitions_of(features[:10], actions[:10], actions[:10], episode[:10], success=True)
+    bad = _transitions_of(features[10:], actions[10:], actions[10:], episode[10:], success=False)
+    from lerobot_conformal.dagger.gate_models import Transitions
+
+    data = Transitions(**{f: np.concatenate([getattr(ok, f), getattr(bad, f)]) for f in Transitions.__dataclass_fields__})
+    q_nets = [MLPHead(2), MLPHead(2)]
+    train_q_networks(q_nets, data, steps=1500, seed=0, gamma=0.9)
+    q = [min(n.predict(np.array([[s, 0.0]]))[0] for n in q_nets) for s in (1.0, -1.0)]
+    assert q[0] > q[1] + 0.2, q  # fixed points: about 0.53 and 0
+
+
+def test_a_switch_the_robot_asked_for_lasts_until_hand_back_capped_at_max_segment(small_run, tmp_path):
+    from lerobot_conformal.dagger.bootstrap import load_policy
+    from lerobot_conformal.dagger.episode import EpisodeContext, run_episode
+    from lerobot_conformal.dagger.gates import Gate
+    from lerobot_conformal.dagger.sources import QuerySource
+    from lerobot_conformal.envs.worlds import get_world
+
+    class AskOnceNeverHandBack(Gate):
+        def query_probability(self, ctx):
+            return 1.0 if ctx.step == 0 else 0.0
+
+        def hand_back(self, ctx, label):
+            return False
+
+    cfg, _ = small_run
+    policy, pre, post = load_policy(cfg.output_dir / "checkpoints" / "initial")
+    gate_cfg = ConformalGateConfig(p_h=0.0, handover_steps=2, max_segment=7, tau_scale=None)
+    cfg = DaggerConfig(**{**{f: getattr(cfg, f) for f in cfg.__dataclass_fields__}, "gate": gate_cfg})
+    world = get_world(cfg.world)
+    env = world.make_env(False)
+    try:
+        result = run_episode(EpisodeContext(policy, pre, post, world, env, world.make_expert("left"), AskOnceNeverHandBack(gate_cfg), cfg), 0)
+    finally:
+        env.close()
+    sources = np.array(result.sources)
+    assert list(sources[:7]) == [QuerySource.ROBOT] * 7 and (sources[7:] == QuerySource.NONE).all()
+
+
+@pytest.mark.parametrize("name", ALL_GATES)
+def test_every_gate_runs_end_to_end_with_the_same_columns(name, tmp_path):
+    from conftest import small_config
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_conformal.dagger.loop import run_dagger
+
+    gate = GateConfig.get_choice_class(name)(**({"tau_scale": None} if name == "conformal" else {}),
+                                            **({"p_h": 0.0} if name == "never" else {}),
+                                            **({"members": 3, "classifier_steps": 50} if name in ("ensemble", "thrifty") else {}),
+                                            **({"classifier_steps": 50} if name in ("safe", "lazy") else {}),
+                                            **({"q_steps": 50} if name == "thrifty" else {}))  # fmt: skip
+    cfg = small_config(tmp_path / name, gate=gate, eval_episodes=0)
+    report = run_dagger(cfg, progress=False)
+    assert report["complete"] and report["gate"] == name
+    for m in report["rounds"]:
+        assert m["forward_passes_per_step"] > 0 and m["ms_per_step"] > 0
+    fp = report["rounds"][0]["forward_passes_per_step"]
+    if name in ("ensemble", "thrifty"):
+        assert fp == pytest.approx(3.0)  # the deployed policy + 2 members, a new chunk every step
+    else:
+        assert fp == pytest.approx(1.0)
+    labels = sum(m["labels"] for m in report["rounds"])
+    steps = sum(m["steps"] for m in report["rounds"])
+    if name == "never":
+        assert labels == 0
+    if name == "always":
+        assert labels == steps
+    dataset = LeRobotDataset(cfg.dataset.repo_id, root=cfg.output_dir / "dataset")
+    for column in ("intervention", "policy_action", "interval_lo", "interval_hi", "query_source", "label_probability"):
+        assert column in dataset.features
+    if name in ("safe", "lazy", "ensemble", "thrifty"):
+        models = sorted(p.name for p in (cfg.output_dir / "gate").glob("models_round_*"))
+        assert models == ["models_round_00", "models_round_01", "models_round_02"]  # prepared, then refit after each round
+
+
+def test_a_gate_with_trained_models_resumes_where_it_stopped(tmp_path, monkeypatch):
+    from conftest import small_config
+
+    from lerobot_conformal.dagger import loop
+
+    gate = ThriftyGateConfig(members=2, classifier_steps=20, q_steps=20)
+    cfg = small_config(tmp_path / "run", gate=gate, eval_episodes=0)
+    original = loop.run_episode
+
+    def crash_in_episode_three(run, index, round_index=0):
+        if index == 3:
+            raise KeyboardInterrupt
+        return original(run, index, round_index)
+
+    monkeypatch.setattr(loop, "run_episode", crash_in_episode_three)
+    with pytest.raises(KeyboardInterrupt):
+        loop.run_dagger(cfg, progress=False)
+    saved = json.loads((cfg.output_dir / "gate" / "gate_state.json").read_text())
+    member = saved["member_dirs"][0]
+    assert "members_round_00" in member  # refit after round 0 was saved
+    monkeypatch.setattr(loop, "run_episode", original)
+    restored = ThriftyGateConfig(members=2).build()
+    restored.load(cfg.output_dir / "gate")
+    assert restored.beta_h == saved["beta_h"] and len(restored.transitions["features"]) > 0
+    assert restored.member_dirs == saved["member_dirs"]
+    report = loop.run_dagger(small_config(tmp_path / "run", gate=gate, eval_episodes=0, resume=True), progress=False)
+    assert report["complete"]
+    episodes = [json.loads(line)["episode"] for line in (cfg.output_dir / "episodes.jsonl").read_text().splitlines()]
+    assert episodes == [0, 1, 2, 3]
