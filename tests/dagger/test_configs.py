@@ -9,7 +9,8 @@ import pytest
 
 from lerobot_conformal.dagger.config import DaggerConfig
 
-CONFIGS = sorted((Path(__file__).resolve().parent.parent / "configs").glob("*.yaml"))
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = sorted(CONFIG_DIR.glob("*.yaml"))
 
 
 def parse(path: Path, *overrides: str) -> DaggerConfig:
@@ -24,7 +25,7 @@ def test_config_parses(path):
 
 
 def test_reach_act_config_is_the_embedded_default():
-    written, embedded = parse(Path("configs/reach_act.yaml") if Path("configs/reach_act.yaml").exists() else CONFIGS[0]), DaggerConfig()
+    written, embedded = parse(CONFIG_DIR / "reach_act.yaml"), DaggerConfig()
     for field in ("world", "rounds", "episodes_per_round", "finetune_steps", "finetune_recency", "recalibration_every", "eval_episodes"):
         assert getattr(written, field) == getattr(embedded, field)
     assert (written.shift.kind, written.shift.before, written.shift.after, written.shift.at_episode) == (

@@ -20,39 +20,14 @@ from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
 from lerobot_conformal.intervals import ScoreGroup, conformal_quantile
 from lerobot_conformal.policies.conformal import ConformalConfig, ConformalSettings
-from lerobot_conformal.policies.conformal.modeling_conformal import ConformalPolicy, action_stats_of
+from lerobot_conformal.policies.conformal.modeling_conformal import ConformalPolicy
 from lerobot_conformal.policies.conformal.wrapping import CalibrationSource, PolicyPath, WrapConfig, wrap_checkpoint
 
 GROUPS = [ScoreGroup("position", [0, 1, 2], "norm"), ScoreGroup("gripper", [3], "signed")]
 
 
-def observations(seed: int, steps: int):
-    """A deterministic stream of raw observations (what an env would give)."""
-    rng = np.random.default_rng(seed)
-    for _ in range(steps):
-        yield {
-            "observation.state": torch.tensor(rng.normal(size=(1, 4)), dtype=torch.float32),
-            "observation.environment_state": torch.tensor(rng.uniform(-1, 1, size=(1, 3)), dtype=torch.float32),
-        }
-
-
-def load_bare(checkpoint, **config_overrides):
-    config = PreTrainedConfig.from_pretrained(checkpoint)
-    for key, value in config_overrides.items():
-        setattr(config, key, value)
-    return get_policy_class(config.type).from_pretrained(checkpoint, config=config), config
-
-
-def wrapped(checkpoint, settings=None, **config_overrides):
-    """A ConformalPolicy around the checkpoint (with base config overrides), its processors."""
-    bare, config = load_bare(checkpoint, **config_overrides)
-    pre, post = make_pre_post_processors(config, pretrained_path=str(checkpoint))
-    conformal_config = ConformalConfig.from_base(config, conformal=settings or ConformalSettings())
-    return ConformalPolicy.wrap(bare, conformal_config, dataset_stats=action_stats_of(post)), pre, post
-
-
 @pytest.mark.parametrize("kind, overrides", [("act", {}), ("act", {"n_action_steps": 1}), ("diffusion", {})])
-def test_wrapped_actions_equal_unwrapped_exactly(kind, overrides, request):
+def test_wrapped_actions_equal_unwrapped_exactly(kind, overrides, request, load_bare, observations, wrapped):
     checkpoint = request.getfixturevalue(f"tiny_{kind}_checkpoint")
     policy, pre, _ = wrapped(checkpoint, **overrides)
     bare, _ = load_bare(checkpoint, **overrides)
@@ -70,7 +45,7 @@ def test_wrapped_actions_equal_unwrapped_exactly(kind, overrides, request):
         assert lo.shape[-1] == 4 and np.all(lo <= hi)
 
 
-def test_interval_contains_prediction_widens_and_narrows(tiny_act_checkpoint):
+def test_interval_contains_prediction_widens_and_narrows(tiny_act_checkpoint, observations, wrapped):
     settings = ConformalSettings(score_groups=GROUPS, lr=0.2, window=None, q0=0.05)
     policy, pre, post = wrapped(tiny_act_checkpoint, settings, n_action_steps=1)
     policy.reset()
@@ -91,7 +66,7 @@ def test_interval_contains_prediction_widens_and_narrows(tiny_act_checkpoint):
     assert np.all(widths[1] < widths[0])  # labels equal to the prediction narrowed them
 
 
-def test_label_updates_each_horizon_from_the_prediction_made_h_steps_earlier(tiny_act_checkpoint):
+def test_label_updates_each_horizon_from_the_prediction_made_h_steps_earlier(tiny_act_checkpoint, observations, wrapped):
     alpha, lr = 0.2, 0.1
     settings = ConformalSettings(alpha=alpha, lr=lr, window=None)  # every dim a signed pair
     policy, pre, _ = wrapped(tiny_act_checkpoint, settings, n_action_steps=1)  # a new chunk each step
@@ -117,7 +92,7 @@ def test_label_updates_each_horizon_from_the_prediction_made_h_steps_earlier(tin
         np.testing.assert_allclose(policy.intervals.signed.q, expected, atol=1e-12)
 
 
-def test_queue_of_whole_chunks_verifies_one_horizon_per_step(tiny_act_checkpoint):
+def test_queue_of_whole_chunks_verifies_one_horizon_per_step(tiny_act_checkpoint, observations, wrapped):
     policy, pre, _ = wrapped(tiny_act_checkpoint)  # chunk 5, n_action_steps 5
     policy.reset()
     seen = []
@@ -127,7 +102,7 @@ def test_queue_of_whole_chunks_verifies_one_horizon_per_step(tiny_act_checkpoint
     assert seen == [[0], [1], [2], [3], [4], [0], [1], [2], [3], [4]]
 
 
-def test_diffusion_chunk_is_the_executed_slice(tiny_diffusion_checkpoint):
+def test_diffusion_chunk_is_the_executed_slice(tiny_diffusion_checkpoint, observations, wrapped):
     policy, pre, post = wrapped(tiny_diffusion_checkpoint)
     policy.reset()
     torch.manual_seed(0)
@@ -141,7 +116,7 @@ def test_diffusion_chunk_is_the_executed_slice(tiny_diffusion_checkpoint):
     np.testing.assert_allclose(first_chunk, np.stack(executed[:4]), atol=1e-5)
 
 
-def test_save_load_round_trip_keeps_actions_intervals_and_iqt_state(tiny_act_checkpoint, tmp_path):
+def test_save_load_round_trip_keeps_actions_intervals_and_iqt_state(tiny_act_checkpoint, tmp_path, observations, wrapped):
     policy, pre, post = wrapped(tiny_act_checkpoint, ConformalSettings(score_groups=GROUPS), n_action_steps=1)
     policy.reset()
     for obs in observations(7, 20):
@@ -160,7 +135,7 @@ def test_save_load_round_trip_keeps_actions_intervals_and_iqt_state(tiny_act_che
         np.testing.assert_array_equal(policy.last_uncertainty, loaded.last_uncertainty)
 
 
-def test_bad_feedback_raises_and_leaves_trackers_untouched(tiny_act_checkpoint):
+def test_bad_feedback_raises_and_leaves_trackers_untouched(tiny_act_checkpoint, observations, wrapped):
     policy, pre, _ = wrapped(tiny_act_checkpoint)
     policy.reset()
     with pytest.raises(ValueError, match="before any prediction"):
@@ -181,7 +156,7 @@ def test_bad_feedback_raises_and_leaves_trackers_untouched(tiny_act_checkpoint):
         policy.observe(np.zeros(4), 1.0)
 
 
-def test_unknown_base_type_names_the_known_ones(tiny_act_checkpoint, tmp_path):
+def test_unknown_base_type_names_the_known_ones(tiny_act_checkpoint, tmp_path, wrapped):
     policy, _, _ = wrapped(tiny_act_checkpoint)
     policy.save_pretrained(tmp_path)
     config = json.loads((tmp_path / "config.json").read_text())
@@ -196,7 +171,7 @@ def test_unknown_base_type_names_the_known_ones(tiny_act_checkpoint, tmp_path):
         ConformalConfig()
 
 
-def test_wrap_with_calibration_sets_q0_to_held_out_residual_quantiles(tiny_act_checkpoint, synthetic_dataset, tmp_path):
+def test_wrap_with_calibration_sets_q0_to_held_out_residual_quantiles(tiny_act_checkpoint, synthetic_dataset, tmp_path, load_bare):
     held_out = [6, 7]
     cfg = WrapConfig(
         policy=PolicyPath(str(tiny_act_checkpoint)),
@@ -262,7 +237,7 @@ print(cls.__name__, type(policy).__name__, policy.config.base_type)
     assert run_python(code, tmp_path).split()[-3:] == ["ConformalPolicy", "ConformalPolicy", "act"]
 
 
-def test_lerobot_train_fine_tunes_inside_the_wrapper(tiny_act_checkpoint, synthetic_dataset, tmp_path):
+def test_lerobot_train_fine_tunes_inside_the_wrapper(tiny_act_checkpoint, synthetic_dataset, tmp_path, observations, wrapped):
     policy, pre, post = wrapped(tiny_act_checkpoint)
     policy.reset()
     for obs in observations(4, 12):
@@ -293,7 +268,7 @@ def test_lerobot_train_fine_tunes_inside_the_wrapper(tiny_act_checkpoint, synthe
 
 
 @pytest.mark.parametrize("kind, spread, overrides", [("diffusion", "samples", {}), ("act", "overlap", {"n_action_steps": 1})])
-def test_normalised_scores_give_state_dependent_intervals(kind, spread, overrides, request):
+def test_normalised_scores_give_state_dependent_intervals(kind, spread, overrides, request, load_bare, observations, wrapped):
     checkpoint = request.getfixturevalue(f"tiny_{kind}_checkpoint")
     settings = ConformalSettings(spread=spread, spread_samples=4, q0=0.5, window=None)
     policy, pre, _ = wrapped(checkpoint, settings, **overrides)
@@ -317,7 +292,7 @@ def test_normalised_scores_give_state_dependent_intervals(kind, spread, override
     assert np.all(policy.intervals.signed.q[offset] < before)
 
 
-def test_spread_needs_the_right_base(tiny_act_checkpoint):
+def test_spread_needs_the_right_base(tiny_act_checkpoint, wrapped):
     with pytest.raises(ValueError, match="Diffusion"):
         wrapped(tiny_act_checkpoint, ConformalSettings(spread="samples"))
     with pytest.raises(ValueError, match="overlapping chunks"):

@@ -11,7 +11,6 @@ import torch
 from conftest import tiny_act_config
 from lerobot_conformal.intervals import ChunkIntervals, ScoreGroup
 from lerobot_conformal.policies.conformal import ConformalConfig, ConformalSettings
-from test_conformal_policy import load_bare, observations, wrapped
 
 
 @pytest.mark.parametrize("groups", [None, [ScoreGroup("position", [0, 1], "norm"), ScoreGroup("yaw", [2], "signed")]],
@@ -56,7 +55,7 @@ def test_act_temporal_ensembling_is_refused():
         ConformalConfig.from_base(base)
 
 
-def test_covered_agrees_with_contains_when_a_quantile_is_below_zero(tiny_act_checkpoint):
+def test_covered_agrees_with_contains_when_a_quantile_is_below_zero(tiny_act_checkpoint, observations, wrapped):
     """q < 0 clamps the interval at the prediction; a label exactly there is inside it."""
     policy, pre, _ = wrapped(tiny_act_checkpoint, ConformalSettings(score_groups=[ScoreGroup("position", [0, 1, 2], "norm"),
                                                                                   ScoreGroup("gripper", [3], "signed")]))  # fmt: skip
@@ -73,7 +72,7 @@ def test_covered_agrees_with_contains_when_a_quantile_is_below_zero(tiny_act_che
     assert policy.observe(outside, 1.0)["covered"] is False
 
 
-def test_normalised_scores_work_in_predict_action_chunk_outside_select_action(tiny_diffusion_checkpoint):
+def test_normalised_scores_work_in_predict_action_chunk_outside_select_action(tiny_diffusion_checkpoint, load_bare, observations, wrapped):
     """lerobot's offline mode (a batch of stacked observations, empty queues): the sample
     spread is drawn from the batch, and the chunk is still exactly the base's."""
     settings = ConformalSettings(spread="samples", spread_samples=4, q0=0.5, window=None)
