@@ -16,8 +16,6 @@ import draccus
 
 from lerobot_conformal.envs.demos import DemosConfig, record_demos
 
-__all__ = ["DemosConfig", "main", "record_demos"]
-
 
 @draccus.wrap()
 def main(cfg: DemosConfig) -> None:

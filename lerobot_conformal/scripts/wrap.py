@@ -17,11 +17,7 @@ import logging
 import draccus
 import numpy as np
 
-# PolicyPath and CalibrationSource are re-exported for lerobot_conformal/dagger/loop.py until
-# it imports them from lerobot_conformal.policies.conformal.wrapping.
-from lerobot_conformal.policies.conformal.wrapping import CalibrationSource, PolicyPath, WrapConfig, wrap_checkpoint
-
-__all__ = ["CalibrationSource", "PolicyPath", "WrapConfig", "main", "wrap_checkpoint"]
+from lerobot_conformal.policies.conformal.wrapping import WrapConfig, wrap_checkpoint
 
 
 @draccus.wrap()
