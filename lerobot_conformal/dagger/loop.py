@@ -93,7 +93,7 @@ class Run:
             heldout_demos=(demos[0], Path(demos[1]), state.heldout_demos) if demos and state.heldout_demos else None,
             train_demos=(demos[0], Path(demos[1]), demos[2]) if demos else None,
             base_config=base_config, base_train_steps=cfg.policy.train_steps,
-            member_cache=cache / f"members_{cfg.gate.type}" if cache is not None else None,
+            member_cache=cache / "members" if cache is not None else None,  # shared by ensemble and thrifty
             train_data=(self.train_target.repo_id, self.train_target.resolved_root()),
             episode_weights=episode_weights, round_index=round_index,
         )  # fmt: skip
