@@ -115,7 +115,7 @@ def grid(tier: str) -> list[Cell]:
     small = ["conformal", "human", "ensemble", "lazy", "never"]
     add("conformal_reach", "diffusion", "sudden", 0.2, small)
     add("panda_pick", "act", "sudden", 0.2, small)
-    return cells
+    return list(dict.fromkeys(cells))  # `never` ignores p_h: its cell of another p_h is the same run
 
 
 def cell_config(cell: Cell, tier: str, out: Path, cache: Path) -> DaggerConfig:
