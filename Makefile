@@ -16,7 +16,7 @@ PYTHON312 ?= $(shell \
 		[ -n "$$c" ] && "$$c" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 12))' 2>/dev/null && echo "$$c" && break; \
 	done)
 
-.PHONY: setup test test-slow demo demo-iqt bench clean
+.PHONY: setup test test-slow demo demo-iqt bench bench-dagger clean
 
 setup: $(STAMP)
 
@@ -28,8 +28,11 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test]'
 	@touch $(STAMP)
 
+# Lint and format checks first (ruff, configured in pyproject.toml), then the tests.
 # pytest exits 5 when a selection collects no test: not a failure.
 test: setup
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 	$(PY) -m pytest -q; rc=$$?; [ $$rc -eq 5 ] && rc=0; exit $$rc
 
 test-slow: setup
@@ -49,6 +52,11 @@ bench: setup
 	$(PY) scripts/bench_policy.py
 	$(PY) scripts/bench_worlds.py
 	$(PY) scripts/bench_viz.py
+
+# The gate benchmark (hours on 2 cores; resumable: rerun to continue). Records in docs/benchmarks/.
+bench-dagger: setup
+	$(VENV)/bin/lerobot-conformal-bench --tier=full --output_dir=outputs/bench --records=docs/benchmarks/dagger_records.jsonl
+	$(PY) scripts/bench_summary.py docs/benchmarks/dagger_records.jsonl --write-docs
 
 clean:
 	rm -rf $(VENV) outputs .pytest_cache

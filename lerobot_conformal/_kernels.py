@@ -19,7 +19,9 @@ _LABELS, _STEPS, _ERRORS, _SLOT = 0, 1, 2, 3  # integer state rows
 
 
 @njit(cache=True, nogil=True)
-def iqt_step(fstate, istate, window_buffer, scores, observed, active, p, params, err_out, start, stop, issued):
+def iqt_step(
+    fstate, istate, window_buffer, scores, observed, active, p, params, err_out, start, stop, issued
+):
     """One IQT step over flat tracker arrays, in place (see IntermittentQuantileTracker.update).
 
     The one home of the update rule, also called from observe_chunk below.
@@ -177,8 +179,34 @@ def observe_chunk(
         elif not is_verified[h] and run_start >= 0:
             lo, hi = run_start * 2 * n_signed, h * 2 * n_signed
             glo, ghi = run_start * n_groups, h * n_groups
-            iqt_step(signed_f, signed_i, signed_wb, signed_scores, observed_signed, every, p, signed_params, signed_err, lo, hi, signed_issued)
-            iqt_step(norm_f, norm_i, norm_wb, norm_scores, observed_norm, every, p, norm_params, norm_err, glo, ghi, norm_issued)
+            iqt_step(
+                signed_f,
+                signed_i,
+                signed_wb,
+                signed_scores,
+                observed_signed,
+                every,
+                p,
+                signed_params,
+                signed_err,
+                lo,
+                hi,
+                signed_issued,
+            )
+            iqt_step(
+                norm_f,
+                norm_i,
+                norm_wb,
+                norm_scores,
+                observed_norm,
+                every,
+                p,
+                norm_params,
+                norm_err,
+                glo,
+                ghi,
+                norm_issued,
+            )
             run_start = -1
     return m
 

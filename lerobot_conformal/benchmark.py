@@ -89,7 +89,9 @@ def grid(tier: str) -> list[Cell]:
     def add(world, policy, shift, p_h, gate_list, budget="own", overrides=()):
         for seed in seeds:
             for g in gate_list:
-                cells.append(Cell(world, policy, g, shift, 0.0 if g == "never" else p_h, seed, budget, overrides))
+                cells.append(
+                    Cell(world, policy, g, shift, 0.0 if g == "never" else p_h, seed, budget, overrides)
+                )
 
     # 1. The main context: reach + ACT, sudden expert shift, p_h = 0.2, every gate's own rule.
     add("conformal_reach", "act", "sudden", 0.2, gates)
@@ -105,7 +107,15 @@ def grid(tier: str) -> list[Cell]:
     # 5. The tau sweep: the paper's 0.03..0.21 is 1x..7x its smallest value; ours is tau_scale
     # 1..7 x the warm-start u_t. Ensemble's doubt threshold as quantiles of its held-out doubt.
     for k in (1, 2, 4, 5, 6, 7):  # 3 is the default, in the main context
-        add("conformal_reach", "act", "sudden", 0.2, ["conformal"], f"tau_scale_{k}", (("tau_scale", float(k)),))
+        add(
+            "conformal_reach",
+            "act",
+            "sudden",
+            0.2,
+            ["conformal"],
+            f"tau_scale_{k}",
+            (("tau_scale", float(k)),),
+        )
     for q in (0.9, 0.999):  # 0.99 is the default
         add("conformal_reach", "act", "sudden", 0.2, ["ensemble"], f"novelty_{q}", (("novelty_quantile", q),))
     # 6. The budget sweep (labels against post-shift error): target rates.
@@ -143,7 +153,13 @@ def cell_config(cell: Cell, tier: str, out: Path, cache: Path) -> DaggerConfig:
         if cell.gate == "thrifty":
             gate_kwargs.update(q_steps=50)
     return DaggerConfig(
-        world=cell.world, shift=shift, policy=policy, gate=gate_cls(**gate_kwargs), output_dir=out, seed=cell.seed, **kwargs
+        world=cell.world,
+        shift=shift,
+        policy=policy,
+        gate=gate_cls(**gate_kwargs),
+        output_dir=out,
+        seed=cell.seed,
+        **kwargs,
     )
 
 
@@ -240,7 +256,13 @@ def run_grid(cfg: BenchConfig, progress: bool = True) -> dict:
     todo = [c for c in cells if finished_report(cfg.output_dir / c.name) is None]
     cfg.output_dir.mkdir(parents=True, exist_ok=True)
     failed: dict[str, str] = {}
-    bar = tqdm(total=len(cells), initial=len(cells) - len(todo), desc=f"bench {cfg.tier}", unit="run", disable=not progress)
+    bar = tqdm(
+        total=len(cells),
+        initial=len(cells) - len(todo),
+        desc=f"bench {cfg.tier}",
+        unit="run",
+        disable=not progress,
+    )
     jobs = [(c, cfg.tier, str(cfg.output_dir)) for c in todo]
     # Bases (and ensemble members) are cached per seed: the first run of a seed builds them,
     # later ones wait on the cache lock and reuse them.

@@ -3,15 +3,14 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 import torch
-from tqdm import tqdm
-
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION
+from tqdm import tqdm
 
 
 def dataset_batches(base_config, repo_id: str, root: str | Path | None, episodes: list[int] | None, batch_size: int = 32,
@@ -26,7 +25,9 @@ def dataset_batches(base_config, repo_id: str, root: str | Path | None, episodes
             delta[key] = [i / fps for i in base_config.observation_delta_indices]
     action_indices = list(base_config.action_delta_indices)
     delta[ACTION] = [i / fps for i in action_indices]
-    dataset = LeRobotDataset(repo_id, root=root, episodes=episodes, delta_timestamps=delta, video_backend="pyav")
+    dataset = LeRobotDataset(
+        repo_id, root=root, episodes=episodes, delta_timestamps=delta, video_backend="pyav"
+    )
     # The chunk predict_action_chunk returns starts at the current step: skip the past
     # actions that some policies (Diffusion, n_obs_steps > 1) are trained to predict too.
     start = -int(action_indices[0])
@@ -48,7 +49,9 @@ def calibration_pairs(policy, preprocessor, repo_id: str, root: str | Path | Non
     """
     horizon = policy.intervals.horizon
     predictions, targets, valid = [], [], []
-    for observation, target, pad, _ in dataset_batches(policy.config.base, repo_id, root, episodes, batch_size, progress):
+    for observation, target, pad, _ in dataset_batches(
+        policy.config.base, repo_id, root, episodes, batch_size, progress
+    ):
         with torch.no_grad():
             policy.base.reset()  # offline mode: predict from the batch, not from queues
             chunk = policy.base.predict_action_chunk(preprocessor(observation))

@@ -19,8 +19,9 @@ scores are s / sigma and the interval is a_hat +- q * sigma.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -41,7 +42,9 @@ class ScoreGroup:
 
     def __post_init__(self) -> None:
         if self.kind not in SCORE_KINDS:
-            raise ValueError(f"score group {self.name!r}: kind must be one of {SCORE_KINDS}, got {self.kind!r}")
+            raise ValueError(
+                f"score group {self.name!r}: kind must be one of {SCORE_KINDS}, got {self.kind!r}"
+            )
         if not self.dims:
             raise ValueError(f"score group {self.name!r} has no dims")
         self.dims = [int(d) for d in self.dims]
@@ -131,7 +134,9 @@ class ChunkIntervals:
         self.groups = list(groups) if groups is not None else default_groups(self.action_dim)
         validate_groups(self.groups, self.action_dim)
         self.alpha = float(alpha)
-        self.signed_dims = np.array([d for g in self.groups if g.kind == "signed" for d in g.dims], dtype=np.int64)
+        self.signed_dims = np.array(
+            [d for g in self.groups if g.kind == "signed" for d in g.dims], dtype=np.int64
+        )
         self.norm_groups = [g for g in self.groups if g.kind == "norm"]
         # Membership matrix (D, n_norm): squared residuals @ membership = squared group norms.
         self._membership = np.zeros((self.action_dim, len(self.norm_groups)))
@@ -142,15 +147,21 @@ class ChunkIntervals:
         self._norm_dims = np.flatnonzero(self._norm_dim_group >= 0)
         iqt_kwargs = dict(lr=lr, window=window, schedule=schedule, p_min=p_min, decay_eps=decay_eps)
         # signed[..., 0] tracks s = a* - a_hat (q_hi), signed[..., 1] s = a_hat - a* (q_lo).
-        self.signed = IntermittentQuantileTracker(alpha / 2, shape=(self.horizon, len(self.signed_dims), 2), **iqt_kwargs)
-        self.norm = IntermittentQuantileTracker(alpha, shape=(self.horizon, len(self.norm_groups)), **iqt_kwargs)
+        self.signed = IntermittentQuantileTracker(
+            alpha / 2, shape=(self.horizon, len(self.signed_dims), 2), **iqt_kwargs
+        )
+        self.norm = IntermittentQuantileTracker(
+            alpha, shape=(self.horizon, len(self.norm_groups)), **iqt_kwargs
+        )
         self._width_signed, self._width_norm = self._width_matrices()
         # For the compiled u_t: each signed dim's and norm tracker's group, dims per group
         # (a norm group counts as one: its width is the diameter, not a mean over dims).
         group_of_dim = {d: j for j, g in enumerate(self.groups) for d in g.dims}
         self._signed_group = np.array([group_of_dim[int(d)] for d in self.signed_dims], dtype=np.int64)
         self._norm_group = np.array([self.groups.index(g) for g in self.norm_groups], dtype=np.int64)
-        self._group_size = np.array([len(g.dims) if g.kind == "signed" else 1 for g in self.groups], dtype=np.float64)
+        self._group_size = np.array(
+            [len(g.dims) if g.kind == "signed" else 1 for g in self.groups], dtype=np.float64
+        )
         self._selected_cache: dict = {}
         self._no_label = np.zeros(self.action_dim)
         self._p_buffer = np.ones(1)
@@ -180,14 +191,18 @@ class ChunkIntervals:
         return [g.name for g in self.groups]
 
     # ------------------------------------------------------------- warm start
-    def set_q0(self, signed: np.ndarray | float | None = None, norm: np.ndarray | float | None = None) -> None:
+    def set_q0(
+        self, signed: np.ndarray | float | None = None, norm: np.ndarray | float | None = None
+    ) -> None:
         """Set the warm start: signed of shape (H, n_signed, 2) [hi, lo], norm (H, n_norm)."""
         if signed is not None:
             self.signed.set_q0(signed)
         if norm is not None:
             self.norm.set_q0(norm)
 
-    def calibrate(self, predictions: np.ndarray, targets: np.ndarray, valid: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    def calibrate(
+        self, predictions: np.ndarray, targets: np.ndarray, valid: np.ndarray | None = None
+    ) -> dict[str, np.ndarray]:
         """Split-conformal warm start from held-out (prediction, target) chunk pairs.
 
         predictions, targets: (N, H, D); valid: (N, H) bool (False where the target runs past
@@ -223,7 +238,9 @@ class ChunkIntervals:
         targets = np.asarray(targets, dtype=np.float64)
         expected = (predictions.shape[0], self.horizon, self.action_dim)
         if predictions.shape != expected or targets.shape != expected:
-            raise ValueError(f"calibration arrays have shapes {predictions.shape} and {targets.shape}, expected {expected}")
+            raise ValueError(
+                f"calibration arrays have shapes {predictions.shape} and {targets.shape}, expected {expected}"
+            )
         valid = np.ones(expected[:2], dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
         check_finite("calibration predictions", predictions)
         check_finite("calibration targets", targets)
@@ -252,7 +269,9 @@ class ChunkIntervals:
     def _check_chunk(self, name: str, chunk: np.ndarray) -> np.ndarray:
         chunk = np.asarray(chunk, dtype=np.float64)
         if chunk.ndim != 2 or chunk.shape[1] != self.action_dim or not 1 <= chunk.shape[0] <= self.horizon:
-            raise ValueError(f"{name} has shape {chunk.shape}, expected (h, {self.action_dim}) with 1 <= h <= {self.horizon}")
+            raise ValueError(
+                f"{name} has shape {chunk.shape}, expected (h, {self.action_dim}) with 1 <= h <= {self.horizon}"
+            )
         check_finite(name, chunk)
         return chunk
 
@@ -272,7 +291,9 @@ class ChunkIntervals:
         chunk = self._check_chunk("chunk", chunk)
         n = chunk.shape[0]
         if offset < 0 or offset + n > self.horizon:
-            raise ValueError(f"rows {offset}..{offset + n - 1} exceed the {self.horizon} tracked horizon steps")
+            raise ValueError(
+                f"rows {offset}..{offset + n - 1} exceed the {self.horizon} tracked horizon steps"
+            )
         sigma = self._check_sigma(sigma, chunk.shape)
         scale = np.ones_like(chunk) if sigma is None else sigma
         q_signed = self.signed._q.reshape(self.signed.shape)[offset : offset + n]
@@ -301,7 +322,9 @@ class ChunkIntervals:
         width = (hi - lo) @ self._width_signed + radius @ self._width_norm
         if sigma is None:
             return ChunkInterval(chunk, lo, hi, radius, width, self.group_names)
-        return ChunkInterval(chunk, lo, hi, radius, width, self.group_names, sigma=sigma, radius_unit=radius_unit)
+        return ChunkInterval(
+            chunk, lo, hi, radius, width, self.group_names, sigma=sigma, radius_unit=radius_unit
+        )
 
     def contains(self, interval: ChunkInterval, row: int, label: np.ndarray) -> bool:
         """Whether `label` lies in the interval's region at row `row` (box and balls)."""
@@ -348,7 +371,7 @@ class ChunkIntervals:
         stop = min(offset + spec.horizon_steps, self.horizon)
         if not 0 <= offset < stop:
             raise ValueError(f"horizon offset {offset} outside the {self.horizon} tracked steps")
-        key = (tuple(spec.groups) if spec.groups is not None else None)
+        key = tuple(spec.groups) if spec.groups is not None else None
         selected = self._selected_cache.get(key)
         if selected is None:
             selected = np.zeros(len(self.groups), dtype=bool)
@@ -356,8 +379,15 @@ class ChunkIntervals:
             self._selected_cache[key] = selected
         return float(
             chunk_uncertainty(
-                self.signed._q, self.norm._q, self._signed_group, self._norm_group, self._group_size,
-                selected, offset, stop, spec.reduce == "max",
+                self.signed._q,
+                self.norm._q,
+                self._signed_group,
+                self._norm_group,
+                self._group_size,
+                selected,
+                offset,
+                stop,
+                spec.reduce == "max",
             )  # fmt: skip
         )
 
@@ -437,7 +467,9 @@ class ChunkIntervals:
             self._signed_issued, self._norm_issued,
         )  # fmt: skip
         if m < 0:
-            raise ValueError(f"label at step {step} cannot be scored: {self._non_finite_scores(step, p_value)}; no tracker was updated")
+            raise ValueError(
+                f"label at step {step} cannot be scored: {self._non_finite_scores(step, p_value)}; no tracker was updated"
+            )
         return {
             "horizons": self._verified[:m, 1].copy(),
             "signed_err": signed_err.reshape(signed.shape),
@@ -461,9 +493,15 @@ class ChunkIntervals:
                 if not np.isfinite(norm[h, j]):
                     names.append(f"horizon {h} {g.name} = {norm[h, j]}")
         if not names:
-            largest = max(np.abs(self._signed_scores).max(initial=0.0), np.abs(self._norm_scores).max(initial=0.0))
+            largest = max(
+                np.abs(self._signed_scores).max(initial=0.0), np.abs(self._norm_scores).max(initial=0.0)
+            )
             return f"residual scores up to {largest:.3g} at p = {p:g} would move q past the float range"
-        return "non-finite residual scores at " + ", ".join(names[:6]) + (f" and {len(names) - 6} more" if len(names) > 6 else "")
+        return (
+            "non-finite residual scores at "
+            + ", ".join(names[:6])
+            + (f" and {len(names) - 6} more" if len(names) > 6 else "")
+        )
 
     # ----------------------------------------------------------- persistence
     def state_dict(self) -> dict[str, np.ndarray]:
@@ -472,7 +510,9 @@ class ChunkIntervals:
         return state
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
-        self.signed.load_state_dict({k[len("signed.") :]: v for k, v in state.items() if k.startswith("signed.")})
+        self.signed.load_state_dict(
+            {k[len("signed.") :]: v for k, v in state.items() if k.startswith("signed.")}
+        )
         self.norm.load_state_dict({k[len("norm.") :]: v for k, v in state.items() if k.startswith("norm.")})
 
     def reset(self) -> None:

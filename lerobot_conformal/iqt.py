@@ -22,7 +22,16 @@ from typing import Any
 
 import numpy as np
 
-from lerobot_conformal._kernels import _ERRORS, _LABELS, _Q, _SLOT, _STEPS, _WEIGHTED_ERRORS, _WINDOW_MAX, iqt_step
+from lerobot_conformal._kernels import (
+    _ERRORS,
+    _LABELS,
+    _Q,
+    _SLOT,
+    _STEPS,
+    _WEIGHTED_ERRORS,
+    _WINDOW_MAX,
+    iqt_step,
+)
 
 SCHEDULES = ("constant", "decaying")
 _NONE = np.zeros(0, dtype=np.bool_)  # "no mask" for the compiled step
@@ -60,7 +69,12 @@ def as_exact_shape(name: str, value: Any, shape: tuple[int, ...], dtype=np.float
 
 
 def _as_mask(name: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
-    if isinstance(value, np.ndarray) and value.dtype == np.bool_ and value.shape == shape and value.flags.c_contiguous:
+    if (
+        isinstance(value, np.ndarray)
+        and value.dtype == np.bool_
+        and value.shape == shape
+        and value.flags.c_contiguous
+    ):
         return value  # the common case, without copies
     return np.ascontiguousarray(as_exact_shape(name, value, shape, dtype=bool))
 
@@ -132,7 +146,12 @@ class IntermittentQuantileTracker:
         self._window_buffer = np.zeros((self.window or 1, n), dtype=np.float64)
         self._scalar_p = np.ones(1)
         self._params = np.array(
-            [self.alpha, self.lr, float(self.window is not None), 0.5 + self.decay_eps if self.schedule == "decaying" else 0.0]
+            [
+                self.alpha,
+                self.lr,
+                float(self.window is not None),
+                0.5 + self.decay_eps if self.schedule == "decaying" else 0.0,
+            ]
         )
 
     # Named views of the state rows.
@@ -160,18 +179,26 @@ class IntermittentQuantileTracker:
         if reset:
             self.reset()
 
-    def set_q(self, q: np.ndarray, where: np.ndarray | None = None, window_scale: np.ndarray | None = None) -> None:
+    def set_q(
+        self, q: np.ndarray, where: np.ndarray | None = None, window_scale: np.ndarray | None = None
+    ) -> None:
         """Move the current quantiles to `q` (only where `where` is True), keeping counters
         and the warm start. For a re-warm-start when the scores' source changes, e.g. a
         fine-tuned policy (see ChunkIntervals.recalibrate). With `window_scale`, the step
         scale's window of those trackers restarts too, holding just that value (the largest
         fresh score): the old window's scores came from the old source as well."""
         q_array = np.array(as_exact_shape("q", q, self.shape), dtype=np.float64)
-        mask = np.ones(self.shape, dtype=bool) if where is None else np.asarray(as_exact_shape("where", where, self.shape, dtype=bool))
+        mask = (
+            np.ones(self.shape, dtype=bool)
+            if where is None
+            else np.asarray(as_exact_shape("where", where, self.shape, dtype=bool))
+        )
         check_finite("q", q_array, where=mask)
         scale = None
         if window_scale is not None:
-            scale = np.abs(np.array(as_exact_shape("window_scale", window_scale, self.shape), dtype=np.float64)).reshape(-1)
+            scale = np.abs(
+                np.array(as_exact_shape("window_scale", window_scale, self.shape), dtype=np.float64)
+            ).reshape(-1)
             check_finite("window_scale", scale.reshape(self.shape), where=mask)
         flat = mask.reshape(-1)
         self._q[flat] = q_array.reshape(-1)[flat]
@@ -204,7 +231,12 @@ class IntermittentQuantileTracker:
                 horizon yet) is inactive. `observed` must lie within `active`.
         """
         shape = self.shape
-        if isinstance(scores, np.ndarray) and scores.dtype == np.float64 and scores.shape == shape and scores.flags.c_contiguous:
+        if (
+            isinstance(scores, np.ndarray)
+            and scores.dtype == np.float64
+            and scores.shape == shape
+            and scores.flags.c_contiguous
+        ):
             scores_arr = scores  # the common case, without conversions
         else:
             scores_arr = np.ascontiguousarray(as_exact_shape("scores", scores, shape))
@@ -263,7 +295,9 @@ class IntermittentQuantileTracker:
     def weighted_miscoverage(self) -> np.ndarray:
         """(1/T) sum_t obs_t err_t / p_t: unbiased for the miscoverage over ALL steps."""
         with np.errstate(invalid="ignore", divide="ignore"):
-            return (self._weighted_errors / np.where(self._steps > 0, self._steps, np.nan)).reshape(self.shape)
+            return (self._weighted_errors / np.where(self._steps > 0, self._steps, np.nan)).reshape(
+                self.shape
+            )
 
     def statistics(self) -> dict[str, np.ndarray]:
         return {

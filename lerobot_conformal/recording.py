@@ -14,9 +14,8 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm import tqdm
-
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from tqdm import tqdm
 
 from lerobot_conformal.envs.worlds import World
 from lerobot_conformal.lerobot_compat import patch_length_one_episode_stats
@@ -50,11 +49,18 @@ def create_dataset(
     """A new, empty LeRobotDataset at the target's root for this world's frames."""
     root = target.resolved_root()
     if root.exists():
-        raise FileExistsError(f"dataset root {root} already exists; choose another --dataset.root or remove it")
+        raise FileExistsError(
+            f"dataset root {root} already exists; choose another --dataset.root or remove it"
+        )
     features = world.dataset_features(images, image_shape)
     features.update(extra_features or {})
     return LeRobotDataset.create(
-        target.repo_id, world.fps, features=features, root=root, robot_type=world.robot_type, use_videos=images
+        target.repo_id,
+        world.fps,
+        features=features,
+        root=root,
+        robot_type=world.robot_type,
+        use_videos=images,
     )
 
 
@@ -68,7 +74,9 @@ def observation_frame(world: World, env, obs: dict[str, Any], images: bool) -> d
     return frame
 
 
-def make_frame(world: World, env, obs: dict[str, Any], action: np.ndarray, images: bool, extra: dict | None = None) -> dict:
+def make_frame(
+    world: World, env, obs: dict[str, Any], action: np.ndarray, images: bool, extra: dict | None = None
+) -> dict:
     """One dataset frame: the observation the action was taken in, the action, the task."""
     frame = observation_frame(world, env, obs, images)
     frame["action"] = np.asarray(action, dtype=np.float32)
@@ -116,7 +124,11 @@ def deployment_features(action_dim: int) -> dict[str, dict]:
         "interval_lo": dict(vector),  # its interval for the executed step
         "interval_hi": dict(vector),
         "uncertainty": dict(scalar),  # u_t
-        "query_source": {"dtype": "int64", "shape": (1,), "names": None},  # a QuerySource: 0 none, 1 robot, 2 human
+        "query_source": {
+            "dtype": "int64",
+            "shape": (1,),
+            "names": None,
+        },  # a QuerySource: 0 none, 1 robot, 2 human
         "label_probability": dict(scalar),  # p_t
         "robot_query_probability": dict(scalar),  # p_r
         "covered": dict(flag),  # the expert's action lay in the interval (known at every step in sim)
@@ -147,7 +159,9 @@ def base_frame(frame: dict) -> dict:
     return {k: v for k, v in frame.items() if k.startswith("observation.") or k in BASE_KEYS}
 
 
-def open_dataset(world: World, target: DatasetTarget, images: bool, image_shape, extra: dict | None, resume: bool):
+def open_dataset(
+    world: World, target: DatasetTarget, images: bool, image_shape, extra: dict | None, resume: bool
+):
     """The dataset at the target: resumed when `resume` and it exists, else created."""
     if resume and target.resolved_root().exists():
         return LeRobotDataset.resume(target.repo_id, root=target.resolved_root())

@@ -110,7 +110,9 @@ def compare_on_stream(
     return {name: StreamResult(name, q, scores > q) for name, q in traces.items()}
 
 
-def plot_tracking(results: dict[str, StreamResult], scores: np.ndarray, alpha: float, title: str, path) -> None:
+def plot_tracking(
+    results: dict[str, StreamResult], scores: np.ndarray, alpha: float, title: str, path
+) -> None:
     """q_t and trailing coverage of each method over time, as a PNG."""
     import matplotlib
 

@@ -11,12 +11,11 @@ from __future__ import annotations
 import contextlib
 import logging
 import sys
+from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Iterator, Sequence
 
 import numpy as np
 import torch
-
 from lerobot.configs import PreTrainedConfig
 from lerobot.configs.default import DatasetConfig
 from lerobot.configs.train import TrainPipelineConfig
@@ -47,11 +46,17 @@ class WeightedEpisodeSampler(EpisodeAwareSampler):
             used[np.asarray(episode_indices_to_use, dtype=np.int64)] = True
         used &= lengths > 0
         if weights is None or len(weights) != len(starts):
-            raise ValueError(f"episode weights: {None if weights is None else len(weights)} for {len(starts)} episodes")
-        self._frame_weights = torch.from_numpy(np.repeat(np.asarray(weights, dtype=np.float64)[used], lengths[used]))
+            raise ValueError(
+                f"episode weights: {None if weights is None else len(weights)} for {len(starts)} episodes"
+            )
+        self._frame_weights = torch.from_numpy(
+            np.repeat(np.asarray(weights, dtype=np.float64)[used], lengths[used])
+        )
 
     def _iter_epoch(self, epoch: int, start: int) -> Iterator[int]:
-        draws = torch.multinomial(self._frame_weights, self._num_frames, replacement=True, generator=self._epoch_generator(epoch))
+        draws = torch.multinomial(
+            self._frame_weights, self._num_frames, replacement=True, generator=self._epoch_generator(epoch)
+        )
         for k in range(start, self._num_frames):
             yield self._frame_index(int(draws[k]))
 
@@ -120,7 +125,9 @@ def train_policy(
     policy.push_to_hub = False
     output_dir = Path(output_dir)
     cfg = TrainPipelineConfig(
-        dataset=DatasetConfig(repo_id=dataset_repo_id, root=str(dataset_root), episodes=episodes, video_backend="pyav"),
+        dataset=DatasetConfig(
+            repo_id=dataset_repo_id, root=str(dataset_root), episodes=episodes, video_backend="pyav"
+        ),
         policy=policy,
         output_dir=output_dir,
         steps=steps,

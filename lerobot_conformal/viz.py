@@ -19,8 +19,8 @@ remote viewer at display_ip:display_port, lerobot's convention).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import rerun as rr
@@ -73,20 +73,38 @@ class TubeLogger:
         self._series: dict[str, list[float]] = {}
         self._scene_episode: int | None = None
         self._spatial: list = []
-        self.recording.log("plots/uncertainty/tau", rr.SeriesLines(colors=[0, 0, 0], names="tau"), static=True)
-        self.recording.log("plots/uncertainty/u", rr.SeriesLines(colors=[128, 0, 160], names="u_t"), static=True)
-        self.recording.log("plots/queries/robot", rr.SeriesPoints(colors=[220, 40, 40], names="robot asked"), static=True)
-        self.recording.log("plots/queries/human", rr.SeriesPoints(colors=[40, 90, 220], names="human stepped in"), static=True)
+        self.recording.log(
+            "plots/uncertainty/tau", rr.SeriesLines(colors=[0, 0, 0], names="tau"), static=True
+        )
+        self.recording.log(
+            "plots/uncertainty/u", rr.SeriesLines(colors=[128, 0, 160], names="u_t"), static=True
+        )
+        self.recording.log(
+            "plots/queries/robot", rr.SeriesPoints(colors=[220, 40, 40], names="robot asked"), static=True
+        )
+        self.recording.log(
+            "plots/queries/human",
+            rr.SeriesPoints(colors=[40, 90, 220], names="human stepped in"),
+            static=True,
+        )
         if self.position is not None:
             self._log_spatial_styles()
 
     def _log_spatial_styles(self) -> None:
         """Styles once, as static components; the per-step geometry comes in flush()."""
-        self.recording.log("world/effector", rr.Points3D.from_fields(radii=0.008, colors=[40, 90, 220]), static=True)
-        self.recording.log("world/prediction", rr.LineStrips3D.from_fields(radii=0.002, colors=[250, 170, 20]), static=True)
-        self.recording.log("world/label", rr.Points3D.from_fields(radii=0.01, colors=[40, 200, 80]), static=True)
+        self.recording.log(
+            "world/effector", rr.Points3D.from_fields(radii=0.008, colors=[40, 90, 220]), static=True
+        )
+        self.recording.log(
+            "world/prediction", rr.LineStrips3D.from_fields(radii=0.002, colors=[250, 170, 20]), static=True
+        )
+        self.recording.log(
+            "world/label", rr.Points3D.from_fields(radii=0.01, colors=[40, 200, 80]), static=True
+        )
         tube = rr.Ellipsoids3D if self.position.kind == "norm" else rr.Boxes3D
-        self.recording.log("world/tube", tube.from_fields(colors=[220, 40, 40, 60], fill_mode="solid"), static=True)
+        self.recording.log(
+            "world/tube", tube.from_fields(colors=[220, 40, 40, 60], fill_mode="solid"), static=True
+        )
 
     @classmethod
     def from_config(cls, cfg, policy, out: Path, world: World | None = None) -> TubeLogger:
@@ -108,7 +126,9 @@ class TubeLogger:
         )
         left = [rrb.Spatial3DView(origin="world", name="tube")] if self.position is not None else []
         left.append(rrb.Spatial2DView(origin="camera", name="camera"))
-        return rrb.Blueprint(rrb.Horizontal(rrb.Vertical(*left), plots, column_shares=[2, 3]), collapse_panels=True)
+        return rrb.Blueprint(
+            rrb.Horizontal(rrb.Vertical(*left), plots, column_shares=[2, 3]), collapse_panels=True
+        )
 
     # ------------------------------------------------------------------ logging
     def log_step(
@@ -140,7 +160,10 @@ class TubeLogger:
         series.setdefault("plots/uncertainty/u", []).append(float(uncertainty))
         series.setdefault("plots/uncertainty/tau", []).append(self.tau)
         series.setdefault("plots/coverage/running", []).append(self._covered / self._steps)
-        for name, flag in (("plots/queries/robot", source == QuerySource.ROBOT), ("plots/queries/human", source == QuerySource.HUMAN)):
+        for name, flag in (
+            ("plots/queries/robot", source == QuerySource.ROBOT),
+            ("plots/queries/human", source == QuerySource.HUMAN),
+        ):
             series.setdefault(name, []).append(1.0 if flag else float("nan"))
         for d in range(interval.prediction.shape[1]):
             series.setdefault(f"plots/action/dim{d}/prediction", []).append(float(interval.prediction[0, d]))
@@ -158,7 +181,9 @@ class TubeLogger:
         # Buffered like the time series, sent as columns in flush().
         centers, half_sizes = self.tube(effector, interval)
         dims = self.position.dims
-        label_point = effector + np.asarray(label)[dims] * self.world.position_scale if label is not None else None
+        label_point = (
+            effector + np.asarray(label)[dims] * self.world.position_scale if label is not None else None
+        )
         self._spatial.append((np.asarray(effector, dtype=np.float64), centers, half_sizes, label_point))
 
     def tube(self, effector: np.ndarray, interval) -> tuple[np.ndarray, np.ndarray]:
@@ -181,7 +206,9 @@ class TubeLogger:
             rr.TimeColumn("round", sequence=rounds),
         ]
         for entity, values in self._series.items():
-            self.recording.send_columns(entity, indexes=indexes, columns=rr.Scalars.columns(scalars=np.array(values)))
+            self.recording.send_columns(
+                entity, indexes=indexes, columns=rr.Scalars.columns(scalars=np.array(values))
+            )
         if self._spatial:
             self._send_spatial(indexes)
         self._times, self._series, self._spatial = [], {}, []
@@ -192,19 +219,27 @@ class TubeLogger:
         half_sizes = [h for _, _, h, _ in self._spatial]
         lengths = [len(c) for c in centers]
         rec = self.recording
-        rec.send_columns("world/effector", indexes=indexes, columns=rr.Points3D.columns(positions=effectors).partition([1] * len(effectors)))
+        rec.send_columns(
+            "world/effector",
+            indexes=indexes,
+            columns=rr.Points3D.columns(positions=effectors).partition([1] * len(effectors)),
+        )
         paths = [np.vstack([e, c]) for e, c in zip(effectors, centers)]
-        rec.send_columns("world/prediction", indexes=indexes, columns=rr.LineStrips3D.columns(strips=paths).partition([1] * len(paths)))
+        rec.send_columns(
+            "world/prediction",
+            indexes=indexes,
+            columns=rr.LineStrips3D.columns(strips=paths).partition([1] * len(paths)),
+        )
         tube = rr.Ellipsoids3D if self.position.kind == "norm" else rr.Boxes3D
         rec.send_columns(
             "world/tube", indexes=indexes,
             columns=tube.columns(centers=np.concatenate(centers), half_sizes=np.concatenate(half_sizes)).partition(lengths),
         )  # fmt: skip
-        labels = [l for _, _, _, l in self._spatial]
-        points = np.array([l for l in labels if l is not None]).reshape(-1, 3)
+        labels = [label for _, _, _, label in self._spatial]
+        points = np.array([label for label in labels if label is not None]).reshape(-1, 3)
         rec.send_columns(
             "world/label", indexes=indexes,
-            columns=rr.Points3D.columns(positions=points).partition([0 if l is None else 1 for l in labels]),
+            columns=rr.Points3D.columns(positions=points).partition([0 if label is None else 1 for label in labels]),
         )  # fmt: skip
 
     def close(self) -> None:
@@ -217,7 +252,9 @@ def _scene_archetype(name: str, value: np.ndarray):
     value = np.asarray(value, dtype=np.float64)
     if name == "pillar":  # x, y, radius, height
         x, y, radius, height = value
-        return rr.Cylinders3D(lengths=[height], radii=[radius], centers=[[x, y, height / 2]], colors=[200, 50, 50, 120])
+        return rr.Cylinders3D(
+            lengths=[height], radii=[radius], centers=[[x, y, height / 2]], colors=[200, 50, 50, 120]
+        )
     if name == "cube":
         return rr.Boxes3D(centers=[value], half_sizes=[[0.02, 0.02, 0.02]], colors=[200, 50, 50])
     return rr.Points3D([value[:3]], radii=0.012, colors=[40, 200, 80])

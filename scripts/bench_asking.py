@@ -58,16 +58,15 @@ def simulate(lr: float, p_h: float, window: int | None, tau_scale: float, alpha:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--seeds", type=int, default=30)
     parser.add_argument("--alpha", type=float, default=0.1)
     parser.add_argument("--tau_scale", type=float, default=3.0, help="tau / q0 (the deployment default is 3)")
     args = parser.parse_args()
     settings = [
-        (lr, p_h, window)
-        for window in (100, None)
-        for lr in (0.15, 0.05, 0.02)
-        for p_h in (0.1, 0.2)
+        (lr, p_h, window) for window in (100, None) for lr in (0.15, 0.05, 0.02) for p_h in (0.1, 0.2)
     ]
     print(f"tau = {args.tau_scale} x q0, alpha = {args.alpha}, {args.seeds} seeds; hard rule, one tracker")
     print("| step scale | lr | p_h | robot query rate per round (score scale " + ", ".join(map(str, ROUND_SCALES))
@@ -81,6 +80,7 @@ def main() -> None:
         alarms = f"{len(bouts) / len(runs):.1f}, {bouts.mean():.0f} / {bouts.max()}" if len(bouts) else "0"
         print(f"| {scale} | {lr} | {p_h} | " + " ".join(f"{x:.2f}" for x in rates)
               + f" | {np.mean([r['miscoverage'] for r in runs]):.3f} | {alarms} |")  # fmt: skip
+
 
 if __name__ == "__main__":
     main()

@@ -17,8 +17,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from benchdocs import write_section  # scripts/ is sys.path[0] when a script runs
+
 from lerobot_conformal.intervals import ChunkIntervals
 from lerobot_conformal.iqt import IntermittentQuantileTracker
 from lerobot_conformal.streams import compare_on_stream, label_probabilities, plot_tracking, score_stream
@@ -41,7 +41,7 @@ def time_update_and_interval(shape: tuple[int, ...], calls: int, p: float = 0.5)
         for i in range(per_block):
             tracker.update(scores[i & 255], p)
             q = tracker.q
-            lo, hi = prediction - q, prediction + q  # the interval read off the trackers
+            _interval = (prediction - q, prediction + q)  # the interval read off the trackers
         blocks.append((time.perf_counter() - start) / per_block * 1e6)
     return float(np.median(blocks))
 
@@ -85,7 +85,9 @@ def coverage_table(n: int, alpha: float, seed: int) -> tuple[list[str], dict]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--calls", type=int, default=100_000, help="timed calls per shape")
     parser.add_argument("--steps", type=int, default=20_000, help="stream length for the coverage table")
     parser.add_argument("--alpha", type=float, default=0.1)
@@ -131,7 +133,6 @@ def main() -> None:
         plot_tracking(results, scores, args.alpha, "step change, score-dependent labels (mean p 0.2)", figure)
         lines += ["", "![q_t and trailing coverage](figures/iqt_tracking.png)"]
         write_section("bench_iqt", "IQT core (`scripts/bench_iqt.py`)", "\n".join(lines))
-
 
 
 if __name__ == "__main__":

@@ -18,13 +18,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
 from benchdocs import write_section  # scripts/ is sys.path[0] when a script runs
-import lerobot_policy_conformal  # noqa: F401
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.act.configuration_act import ACTConfig
 from lerobot.policies.act.modeling_act import ACTPolicy
 
+import lerobot_policy_conformal  # noqa: F401
 from lerobot_conformal.policies.conformal import ConformalConfig, ConformalSettings
 from lerobot_conformal.policies.conformal.modeling_conformal import ConformalPolicy
 
@@ -61,7 +60,7 @@ def run_episode(policy, observations, labels, mode: str) -> float:
     for obs, label in zip(observations, labels):
         policy.select_action(obs)
         if mode != "bare":
-            policy.last_uncertainty  # what the ask gate reads each step
+            _ = policy.last_uncertainty  # what the ask gate reads each step
             policy.observe(label if mode == "labelled" else None, 0.5)
     return (time.perf_counter() - start) / len(observations)
 
@@ -112,7 +111,9 @@ def bench(n_action_steps: int, episodes: int, steps: int) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--no-write-docs", action="store_true")

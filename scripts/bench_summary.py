@@ -45,7 +45,9 @@ def runs_of(records: list[dict]) -> dict[tuple, list[dict]]:
     """(world, policy, shift, p_h, gate, budget_mode, seed) -> its records by round."""
     runs = defaultdict(list)
     for r in records:
-        runs[(r["world"], r["policy"], r["shift"], r["p_h"], r["gate"], r["budget_mode"], r["seed"])].append(r)
+        runs[(r["world"], r["policy"], r["shift"], r["p_h"], r["gate"], r["budget_mode"], r["seed"])].append(
+            r
+        )
     return {k: sorted(v, key=lambda r: r["round"]) for k, v in runs.items()}
 
 
@@ -65,7 +67,11 @@ def labels_to_recover(run: list[dict]) -> tuple[int, bool] | None:
         return None
     labels = 0
     for r in run[s:]:
-        if r["round"] > s and r["autonomous_action_error"] is not None and r["autonomous_action_error"] <= RECOVERY_FACTOR * pre:
+        if (
+            r["round"] > s
+            and r["autonomous_action_error"] is not None
+            and r["autonomous_action_error"] <= RECOVERY_FACTOR * pre
+        ):
             return labels, True
         labels += r["labels"]
     return labels, False
@@ -91,14 +97,19 @@ def plot_context(context: tuple, by_gate: dict, path: Path) -> None:
         rounds = min(len(r) for r in runs)
         x = np.arange(rounds)
         for ax, key in ((ax_l, "labels"), (ax_e, "autonomous_action_error")):
-            values = np.array([[r[i][key] if r[i][key] is not None else np.nan for i in range(rounds)] for r in runs], dtype=float)
+            values = np.array(
+                [[r[i][key] if r[i][key] is not None else np.nan for i in range(rounds)] for r in runs],
+                dtype=float,
+            )
             if key == "labels":
                 values, xs = values[:, :-1], x[:-1]  # the final policy has no deployment round
             else:
                 xs = x
             mean = np.nanmean(values, axis=0)
             line = ax.plot(xs, mean, marker="o", label=f"{gate} ({len(runs)} seeds)")[0]
-            bands = np.array([bootstrap_band(values[:, i][~np.isnan(values[:, i])]) for i in range(values.shape[1])])
+            bands = np.array(
+                [bootstrap_band(values[:, i][~np.isnan(values[:, i])]) for i in range(values.shape[1])]
+            )
             ax.fill_between(xs, bands[:, 0], bands[:, 1], color=line.get_color(), alpha=0.15)
     s = shift_round(next(iter(by_gate.values()))[0])
     for ax in (ax_l, ax_e):
@@ -130,7 +141,12 @@ def summarize(records: list[dict], figures: Path | None) -> tuple[str, list[str]
         name = "_".join(str(c) for c in context).replace(".", "")
         if figures is not None:
             plot_context(context, by_gate, figures / f"bench_{name}.png")
-            lines += [f"### {' / '.join(str(c) for c in context)}", "", f"![{name}](figures/bench_{name}.png)", ""]
+            lines += [
+                f"### {' / '.join(str(c) for c in context)}",
+                "",
+                f"![{name}](figures/bench_{name}.png)",
+                "",
+            ]
         else:
             lines += [f"### {' / '.join(str(c) for c in context)}", ""]
         lines += ["| gate | seeds | labels (all rounds) | robot queries, first shifted round | labels to recover (recovered/seeds) | final autonomous success | final error to current expert |",
@@ -196,7 +212,9 @@ def budget_sweep(records: list[dict], figure: Path | None) -> str:
     runs = runs_of(records)
     points = defaultdict(list)  # gate -> (labels, final error)
     for (world, policy, shift, p_h, gate, budget, _), run in runs.items():
-        if (world, policy, shift, p_h) == ("conformal_reach", "act", "sudden", 0.2) and (budget == "own" or budget.startswith("target_rate")):
+        if (world, policy, shift, p_h) == ("conformal_reach", "act", "sudden", 0.2) and (
+            budget == "own" or budget.startswith("target_rate")
+        ):
             final = run[-1]["autonomous_action_error"]
             if final is not None:
                 points[gate].append((sum(r["labels"] for r in run), final, budget))
@@ -222,16 +240,24 @@ def budget_sweep(records: list[dict], figure: Path | None) -> str:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("records", type=Path)
-    parser.add_argument("--write-docs", action="store_true", help="write the plots and the bench_dagger section of docs/benchmarks.md")
+    parser.add_argument(
+        "--write-docs",
+        action="store_true",
+        help="write the plots and the bench_dagger section of docs/benchmarks.md",
+    )
     args = parser.parse_args()
     records = load(args.records)
     figures = FIGURES if args.write_docs else None
     body, goals = summarize(records, figures)
     sweep = budget_sweep(records, FIGURES / "bench_budget_sweep.png" if args.write_docs else None)
     runs = len(runs_of(records))
-    goals_text = "\n".join(f"- {g}" for g in goals) or "- (no context with both conformal and the baselines yet)"
+    goals_text = (
+        "\n".join(f"- {g}" for g in goals) or "- (no context with both conformal and the baselines yet)"
+    )
     text = (f"{runs} finished runs in `{args.records}`.\n\n{body}\n**Budget sweep** (labels against final error, sudden "
             f"shift, p_h 0.2; own thresholds and target rates):\n\n{sweep}\n**Goals**:\n\n{goals_text}\n")  # fmt: skip
     print(text)

@@ -13,8 +13,8 @@ import time
 from pathlib import Path
 
 import datasets
-
 from benchdocs import write_section  # scripts/ is sys.path[0] when a script runs
+
 from lerobot_conformal.envs.demos import DemosConfig, record_demos
 from lerobot_conformal.envs.worlds import get_world
 from lerobot_conformal.recording import DatasetTarget
@@ -42,7 +42,9 @@ def steps_per_second(world_name: str, images: bool, steps: int) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--demos", type=int, default=100)
     parser.add_argument("--no-write-docs", action="store_true")
@@ -55,12 +57,19 @@ def main() -> None:
             n = args.steps if world == "conformal_reach" else max(args.steps // (20 if images else 5), 50)
             sps = steps_per_second(world, images, n)
             print(f"{world} images={images}: {sps:.0f} steps/s ({n} steps)")
-            rows.append(f"| {world} | {'96x96 camera' if world == 'conformal_reach' and images else ('front + wrist cameras' if images else 'state only')} | {sps:.0f} |")
+            rows.append(
+                f"| {world} | {'96x96 camera' if world == 'conformal_reach' and images else ('front + wrist cameras' if images else 'state only')} | {sps:.0f} |"
+            )
     demo_rows = []
     for world, images in (("conformal_reach", False), ("conformal_reach", True), ("panda_pick", False)):
         with tempfile.TemporaryDirectory() as tmp:
             result = record_demos(
-                DemosConfig(world=world, episodes=args.demos, images=images, dataset=DatasetTarget(repo_id="bench/demos", root=f"{tmp}/d")),
+                DemosConfig(
+                    world=world,
+                    episodes=args.demos,
+                    images=images,
+                    dataset=DatasetTarget(repo_id="bench/demos", root=f"{tmp}/d"),
+                ),
                 progress=False,
             )
         print(f"{args.demos} demos {world} images={images}: {result['seconds']:.1f} s")

@@ -27,7 +27,11 @@ def table(run: Path) -> str:
     ]  # fmt: skip
     for r in m["rounds"]:
         a = r.get("autonomous") or {}
-        cov = [f"{r['group_coverage'][g]['all_steps']:.3f}" for g in groups] if r.get("group_coverage") else ["-"] * len(groups)
+        cov = (
+            [f"{r['group_coverage'][g]['all_steps']:.3f}" for g in groups]
+            if r.get("group_coverage")
+            else ["-"] * len(groups)
+        )
         mark = " (shift)" if r["round"] == shift else ""
         lines.append(
             f"| {r['round']}{mark} | {r['query_rate_robot']:.2f} | {r['labels']} | " + " | ".join(cov)
@@ -35,7 +39,11 @@ def table(run: Path) -> str:
         )  # fmt: skip
     final = m.get("final_autonomous") or {}
     if final:
-        cells = ["final", "", ""] + [""] * len(groups) + ["", f"{final['success_rate']:.2f}", f"{final['current_strategy_rate']:.2f}"]
+        cells = (
+            ["final", "", ""]
+            + [""] * len(groups)
+            + ["", f"{final['success_rate']:.2f}", f"{final['current_strategy_rate']:.2f}"]
+        )
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", goals(m)]
     total = sum(r["labels"] for r in m["rounds"])
@@ -52,25 +60,39 @@ def goals(m: dict) -> str:
     rounds, k = m["rounds"], m.get("shift_round")
     if not k or k >= len(rounds):
         return "goals: not applicable (no shift inside the run)"
-    pre, first, last = rounds[k - 1]["query_rate_robot"], rounds[k]["query_rate_robot"], rounds[-1]["query_rate_robot"]
+    pre, first, last = (
+        rounds[k - 1]["query_rate_robot"],
+        rounds[k]["query_rate_robot"],
+        rounds[-1]["query_rate_robot"],
+    )
     final = m.get("final_autonomous") or {}
     target = 1 - m["alpha"]
     checks = {
         f"pre-shift {pre:.2f} <= 0.10": pre <= 0.10,
         f"first shifted {first:.2f} >= {max(3 * pre, 0.25):.2f}": first >= max(3 * pre, 0.25),
         f"last {last:.2f} <= 0.15": last <= 0.15,
-        f"final autonomous success {final.get('success_rate', 0):.2f} >= 0.8": final.get("success_rate", 0) >= 0.8,
-        f"final current strategy {final.get('current_strategy_rate', 0):.2f} >= 0.8": final.get("current_strategy_rate", 0) >= 0.8,
+        f"final autonomous success {final.get('success_rate', 0):.2f} >= 0.8": final.get("success_rate", 0)
+        >= 0.8,
+        f"final current strategy {final.get('current_strategy_rate', 0):.2f} >= 0.8": final.get(
+            "current_strategy_rate", 0
+        )
+        >= 0.8,
     }
     for g, c in m.get("group_coverage", {}).items():
-        checks[f"coverage {g} {c['all_steps']:.3f} within 0.05 of {target:.2f}"] = abs(c["all_steps"] - target) <= 0.05
+        checks[f"coverage {g} {c['all_steps']:.3f} within 0.05 of {target:.2f}"] = (
+            abs(c["all_steps"] - target) <= 0.05
+        )
     failed = [name for name, ok in checks.items() if not ok]
     return "goals: all hold" if not failed else "goals not met: " + "; ".join(failed)
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("runs", nargs="+", type=Path, help="output directories of lerobot-conformal-dagger runs")
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "runs", nargs="+", type=Path, help="output directories of lerobot-conformal-dagger runs"
+    )
     args = parser.parse_args()
     for run in args.runs:
         if not (run / "metrics.json").exists():

@@ -18,7 +18,9 @@ from lerobot_conformal.streams import compare_on_stream, label_probabilities, pl
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--output_dir", type=Path, default=Path("outputs/demo"))
     parser.add_argument("--steps", type=int, default=20_000)
     parser.add_argument("--alpha", type=float, default=0.1)
@@ -36,7 +38,8 @@ def main() -> None:
     figure = args.output_dir / "iqt_demo.png"
     plot_tracking(results, scores, args.alpha, "step change at half time, score-dependent labels", figure)
     summary = {
-        name: {"coverage_all_steps": 1 - r.miscoverage, "mean_threshold": r.mean_width} for name, r in results.items()
+        name: {"coverage_all_steps": 1 - r.miscoverage, "mean_threshold": r.mean_width}
+        for name, r in results.items()
     }
     summary["target_coverage"] = 1 - args.alpha
     summary["labels"] = int(round(p.sum()))

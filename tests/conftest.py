@@ -49,7 +49,12 @@ def make_synthetic_dataset(root, repo_id="test/synthetic", episodes=8, seed=0):
     for _ in range(episodes):
         for state, goal, action in synthetic_episode(rng):
             dataset.add_frame(
-                {"observation.state": state, "observation.environment_state": goal, "action": action, "task": "reach"}
+                {
+                    "observation.state": state,
+                    "observation.environment_state": goal,
+                    "action": action,
+                    "task": "reach",
+                }
             )
         dataset.save_episode()
     dataset.finalize()
@@ -116,7 +121,9 @@ def small_config(out, **overrides):
     kwargs = dict(
         world="conformal_reach",
         shift=ExpertShift(kind="sudden", before="left", after="right", at_episode=2),
-        policy=PolicySource(demos=8, calibration_demos=2, train_steps=60, chunk_size=5, n_action_steps=1, dim_model=32),
+        policy=PolicySource(
+            demos=8, calibration_demos=2, train_steps=60, chunk_size=5, n_action_steps=1, dim_model=32
+        ),
         conformal=DeploymentConformal(ask=AskRule(rule="hard", tau=1.5)),
         gate=ConformalGateConfig(p_h=0.2, handover_steps=1, tau_scale=None),
         rounds=2,
@@ -142,3 +149,22 @@ def small_run(tmp_path_factory):
     cfg = small_config(out, viz="save")
     report = run_dagger(cfg, progress=False)
     return cfg, report
+
+
+@pytest.fixture
+def read_rrd():
+    """A reader: {entity path: [(step, {component: value})]} from an .rrd, via rerun's RrdReader."""
+    import pyarrow as pa
+    import rerun.experimental as rrx
+
+    def read(path):
+        entries: dict[str, list] = {}
+        for chunk in rrx.RrdReader(str(path)).store().stream():
+            batch: pa.RecordBatch = chunk.to_record_batch()
+            names = batch.schema.names
+            for row in range(batch.num_rows):
+                values = {n: batch.column(n)[row].as_py() for n in names}
+                entries.setdefault(chunk.entity_path, []).append(values)
+        return entries
+
+    return read

@@ -19,7 +19,9 @@ def test_every_full_cell_is_a_valid_run_and_the_main_context_is_paired_over_five
         cfg = cell_config(cell, "full", tmp_path / "x", tmp_path / "bases")
         assert cfg.gate.type == cell.gate and cfg.seed == cell.seed and cfg.shift.kind == cell.shift
     main = [c for c in cells[: 9 * 5]]
-    assert {(c.shift, c.p_h if c.gate != "never" else 0.2, c.budget_mode) for c in main} == {("sudden", 0.2, "own")}
+    assert {(c.shift, c.p_h if c.gate != "never" else 0.2, c.budget_mode) for c in main} == {
+        ("sudden", 0.2, "own")
+    }
     per_seed = Counter(c.seed for c in main)
     assert sorted(per_seed) == [0, 1, 2, 3, 4] and set(per_seed.values()) == {len(gate_names())}
     # the contexts the paper compares are all there
@@ -36,7 +38,9 @@ def test_the_smoke_tier_runs_resumes_and_writes_paired_records(tmp_path):
     assert done["done"] == len(gate_names()) and not done["failed"]
     log = [json.loads(line) for line in (tmp_path / "bench" / "bench_log.jsonl").read_text().splitlines()]
     assert len(log) == len(gate_names())  # the three finished runs were not run again
-    records = [json.loads(line) for line in (tmp_path / "bench" / "dagger_records.jsonl").read_text().splitlines()]
+    records = [
+        json.loads(line) for line in (tmp_path / "bench" / "dagger_records.jsonl").read_text().splitlines()
+    ]
     assert all(set(RECORD_FIELDS) <= set(r) for r in records)
     assert {r["gate"] for r in records} == set(gate_names())
     assert len(records) == len(gate_names()) * 3  # 2 deployed rounds + the final policy per run

@@ -32,7 +32,10 @@ def test_interval_contains_prediction_and_widens_or_narrows():
 def test_label_updates_each_horizon_from_the_chunk_predicted_h_steps_earlier():
     alpha, lr = 0.2, 0.5
     ci = ChunkIntervals(2, 3, alpha=alpha, lr=lr, window=None)  # dims 0, 1 signed
-    chunks = {0: np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]]), 1: np.array([[9.0, 9.0], [5.0, -5.0], [9.0, 9.0]])}
+    chunks = {
+        0: np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]]),
+        1: np.array([[9.0, 9.0], [5.0, -5.0], [9.0, 9.0]]),
+    }
     for step, chunk in chunks.items():
         ci.record(step, chunk)
     label = np.array([3.0, 0.0])  # the expert's action at step 2
@@ -172,6 +175,10 @@ def test_uncertainty_from_quantiles_equals_uncertainty_of_the_interval():
     ci.set_q0(signed=rng.uniform(-0.1, 1, ci.signed.shape), norm=rng.uniform(-0.1, 1, ci.norm.shape))
     chunk = rng.normal(size=(6, 4))
     for offset in range(6):
-        for spec in (UncertaintySpec(None, 3, "mean"), UncertaintySpec(["position"], 2, "max"), UncertaintySpec(["gripper"], 6)):
+        for spec in (
+            UncertaintySpec(None, 3, "mean"),
+            UncertaintySpec(["position"], 2, "max"),
+            UncertaintySpec(["gripper"], 6),
+        ):
             interval = ci.interval(chunk[offset:], offset=offset)
             assert ci.uncertainty_at(offset, spec) == pytest.approx(ci.uncertainty(interval, spec))

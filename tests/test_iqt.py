@@ -105,7 +105,9 @@ def test_score_dependent_labels_need_the_inverse_probability_weight():
         p = np.where(scores > 1.5, 0.9, 0.05)
         miss, _, _ = run_intermittent(scores, p, rng, alpha, weighted=weighted)
         results[weighted] = miss.mean()
-    print(f"all-step miscoverage at alpha={alpha}: with 1/p {results[True]:.4f}, without {results[False]:.4f}")
+    print(
+        f"all-step miscoverage at alpha={alpha}: with 1/p {results[True]:.4f}, without {results[False]:.4f}"
+    )
     assert abs(results[True] - alpha) <= 0.01
     assert abs(results[False] - alpha) > 0.04
 

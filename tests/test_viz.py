@@ -3,31 +3,20 @@
 from __future__ import annotations
 
 import numpy as np
-import pyarrow as pa
-import rerun.experimental as rrx
 
 from lerobot_conformal.envs.worlds import get_world
 from lerobot_conformal.intervals import ChunkIntervals, ScoreGroup
 from lerobot_conformal.viz import TubeLogger
 
 
-def read_rrd(path):
-    """{entity path: [(step, {component: value})]} from an .rrd, via rerun's RrdReader."""
-    entries: dict[str, list] = {}
-    for chunk in rrx.RrdReader(str(path)).store().stream():
-        batch: pa.RecordBatch = chunk.to_record_batch()
-        names = batch.schema.names
-        for row in range(batch.num_rows):
-            values = {n: batch.column(n)[row].as_py() for n in names}
-            entries.setdefault(chunk.entity_path, []).append(values)
-    return entries
-
-
 def logged(groups, path, steps=6, horizon=4):
     world = get_world("conformal_reach")
     intervals = ChunkIntervals(4, horizon, groups)
     rng = np.random.default_rng(0)
-    intervals.set_q0(signed=rng.uniform(0.05, 0.3, intervals.signed.shape), norm=rng.uniform(0.05, 0.3, intervals.norm.shape))
+    intervals.set_q0(
+        signed=rng.uniform(0.05, 0.3, intervals.signed.shape),
+        norm=rng.uniform(0.05, 0.3, intervals.norm.shape),
+    )
     logger = TubeLogger(world, groups, tau=0.2, mode="save", path=path)
     sent = []
     for t in range(steps):
@@ -41,13 +30,22 @@ def logged(groups, path, steps=6, horizon=4):
     return sent
 
 
-def test_tube_boxes_equal_the_logged_intervals(tmp_path):
+def test_tube_boxes_equal_the_logged_intervals(tmp_path, read_rrd):
     groups = [ScoreGroup("position", [0, 1, 2], "signed"), ScoreGroup("yaw", [3], "signed")]
     sent = logged(groups, tmp_path / "boxes.rrd")
     entries = read_rrd(tmp_path / "boxes.rrd")
-    for entity in ("/world/tube", "/world/prediction", "/world/effector", "/world/pillar", "/plots/uncertainty/u", "/plots/action/dim3/hi"):
+    for entity in (
+        "/world/tube",
+        "/world/prediction",
+        "/world/effector",
+        "/world/pillar",
+        "/plots/uncertainty/u",
+        "/plots/action/dim3/hi",
+    ):
         assert entity in entries, entity
-    tube = sorted((row for row in entries["/world/tube"] if row.get("step") is not None), key=lambda r: r["step"])
+    tube = sorted(
+        (row for row in entries["/world/tube"] if row.get("step") is not None), key=lambda r: r["step"]
+    )
     assert [row["step"] for row in tube] == list(range(6))  # one entry per loop step
     for row, (centers, half_sizes) in zip(tube, sent):
         assert len(row["Boxes3D:half_sizes"]) == 4  # a box per predicted step of the chunk
@@ -57,11 +55,13 @@ def test_tube_boxes_equal_the_logged_intervals(tmp_path):
     assert steps == list(range(6))
 
 
-def test_norm_position_group_is_drawn_as_balls(tmp_path):
+def test_norm_position_group_is_drawn_as_balls(tmp_path, read_rrd):
     groups = [ScoreGroup("position", [0, 1, 2], "norm"), ScoreGroup("yaw", [3], "signed")]
     sent = logged(groups, tmp_path / "balls.rrd", steps=3)
     entries = read_rrd(tmp_path / "balls.rrd")
-    tube = sorted((row for row in entries["/world/tube"] if row.get("step") is not None), key=lambda r: r["step"])
+    tube = sorted(
+        (row for row in entries["/world/tube"] if row.get("step") is not None), key=lambda r: r["step"]
+    )
     assert "Ellipsoids3D:half_sizes" in tube[0]
     for row, (_, half_sizes) in zip(tube, sent):
         sizes = np.array(row["Ellipsoids3D:half_sizes"])
@@ -69,7 +69,7 @@ def test_norm_position_group_is_drawn_as_balls(tmp_path):
         np.testing.assert_allclose(sizes[:, 0], sizes[:, 1], rtol=1e-6)  # a ball: equal axes
 
 
-def test_no_position_group_gives_time_series_only(tmp_path):
+def test_no_position_group_gives_time_series_only(tmp_path, read_rrd):
     groups = [ScoreGroup(f"dim{d}", [d], "signed") for d in range(4)]
     logged(groups, tmp_path / "series.rrd", steps=2)
     entries = read_rrd(tmp_path / "series.rrd")

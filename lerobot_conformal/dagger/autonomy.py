@@ -62,11 +62,15 @@ class AutonomyEvaluator:
         return self._references[key]
 
     def followed_strategy(self, path: np.ndarray, seed: int, layout: tuple[float, float]) -> str:
-        distances = {s: path_distance(path, self.reference_path(s, seed, layout)) for s in self.world.strategies}
+        distances = {
+            s: path_distance(path, self.reference_path(s, seed, layout)) for s in self.world.strategies
+        }
         return min(distances, key=distances.get)
 
     @torch.no_grad()
-    def evaluate(self, policy, preprocessor, postprocessor, strategy: str, layout: tuple[float, float]) -> dict[str, Any]:
+    def evaluate(
+        self, policy, preprocessor, postprocessor, strategy: str, layout: tuple[float, float]
+    ) -> dict[str, Any]:
         """Success rate, current-strategy rate and mean action error over the fixed episodes."""
         if self.episodes == 0:
             return {"episodes": 0, "success_rate": None, "current_strategy_rate": None, "action_error": None}
@@ -81,7 +85,11 @@ class AutonomyEvaluator:
             path, info = [], {}
             for _ in range(world.max_steps):
                 observation = observation_frame(world, env, obs, self.images)
-                action = postprocessor(policy.select_action(preprocessor(policy_batch(observation))))[0].cpu().numpy()
+                action = (
+                    postprocessor(policy.select_action(preprocessor(policy_batch(observation))))[0]
+                    .cpu()
+                    .numpy()
+                )
                 expert_action = np.asarray(expert.act(world.expert_observation(env, obs)), dtype=np.float64)
                 errors.append(float(np.linalg.norm(action.astype(np.float64) - expert_action)))
                 path.append(world.effector_position(observation["observation.state"]))

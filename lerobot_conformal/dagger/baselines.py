@@ -30,7 +30,14 @@ from typing import Any
 import numpy as np
 
 from lerobot_conformal.dagger.gate_models import (
-    EnsembleMembers, MLPHead, Transitions, copy_checkpoint, dataset_frames, load_head, save_heads, train_classifier,
+    EnsembleMembers,
+    MLPHead,
+    Transitions,
+    copy_checkpoint,
+    dataset_frames,
+    load_head,
+    save_heads,
+    train_classifier,
     train_q_networks,
 )  # fmt: skip
 from lerobot_conformal.dagger.gates import Gate, GateConfig, GateSetup, StepContext
@@ -41,7 +48,9 @@ logger = logging.getLogger(__name__)
 # --------------------------------------------------------------------------- configs
 @dataclass
 class SafetyClassifierConfig(GateConfig):
-    tau_sup: float = 0.008  # tau_safe = tau_sup x sum_d range_d^2 (about 20% of demo states unsafe in SafeDAgger)
+    tau_sup: float = (
+        0.008  # tau_safe = tau_sup x sum_d range_d^2 (about 20 percent of demo states unsafe in SafeDAgger)
+    )
     classifier_steps: int = 1000  # Adam steps (batch 256) per (re)training
     needs_demos = True
 
@@ -83,7 +92,9 @@ class EnsembleSettings(SafetyClassifierConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.members < 2:
-            raise ValueError(f"gate.members must be >= 2 (the deployed policy and at least one more), got {self.members}")
+            raise ValueError(
+                f"gate.members must be >= 2 (the deployed policy and at least one more), got {self.members}"
+            )
         if not 0 < self.novelty_quantile < 1:
             raise ValueError(f"gate.novelty_quantile must be in (0, 1), got {self.novelty_quantile}")
 
@@ -132,7 +143,9 @@ class SafeGate(Gate):
         self.threshold = 0.5  # on P(unsafe)
         self.tau_safe: float | None = None
         self.classifier: MLPHead | None = None
-        self.heldout: dict[str, np.ndarray] | None = None  # held-out demo frames (features, actions, predictions)
+        self.heldout: dict[str, np.ndarray] | None = (
+            None  # held-out demo frames (features, actions, predictions)
+        )
         # Labelled deployment steps: features, expert action, the policy's prediction then.
         self.labelled: dict[str, list] = {"features": [], "labels": [], "predictions": []}
         self.models_dir: Path | None = None
@@ -154,11 +167,22 @@ class SafeGate(Gate):
         err = [np.sum((frames["actions"] - frames["predictions"]) ** 2, axis=1)]
         if self.labelled["features"]:
             x.append(np.asarray(self.labelled["features"], dtype=np.float32))
-            err.append(np.sum((np.asarray(self.labelled["labels"]) - np.asarray(self.labelled["predictions"])) ** 2, axis=1))
+            err.append(
+                np.sum(
+                    (np.asarray(self.labelled["labels"]) - np.asarray(self.labelled["predictions"])) ** 2,
+                    axis=1,
+                )
+            )
         x, err = np.concatenate(x), np.concatenate(err)
         safe = (err < self.tau_safe).astype(np.float32)
         self.classifier = MLPHead(x.shape[1])
-        loss = train_classifier(self.classifier, x, safe, self.config.classifier_steps, seed=setup.seed + 17 * (setup.round_index + 2))
+        loss = train_classifier(
+            self.classifier,
+            x,
+            safe,
+            self.config.classifier_steps,
+            seed=setup.seed + 17 * (setup.round_index + 2),
+        )
         logger.info("%s: safety classifier on %d frames (%.0f%% unsafe, tau_safe %.4f), loss %.3f", self.name, len(x),
                     100 * (1 - safe.mean()), self.tau_safe, loss)  # fmt: skip
 
@@ -198,10 +222,17 @@ class SafeGate(Gate):
 
     # -- persistence: labelled steps in the memory file, held-out frames with the models
     def state(self) -> dict[str, Any]:
-        return {**super().state(), "tau_safe": self.tau_safe, "models_dir": None if self.models_dir is None else str(self.models_dir)}
+        return {
+            **super().state(),
+            "tau_safe": self.tau_safe,
+            "models_dir": None if self.models_dir is None else str(self.models_dir),
+        }
 
     def arrays(self) -> dict[str, np.ndarray]:
-        return {**super().arrays(), **{f"labelled_{k}": np.asarray(v, dtype=np.float64) for k, v in self.labelled.items()}}
+        return {
+            **super().arrays(),
+            **{f"labelled_{k}": np.asarray(v, dtype=np.float64) for k, v in self.labelled.items()},
+        }
 
     def load_state(self, state: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
         super().load_state(state, arrays)
@@ -248,7 +279,9 @@ class EnsembleGate(SafeGate):
         total = len(_episode_lengths(repo, root))
         dirs = []
         for k in range(1, self.config.members):
-            home = setup.member_cache if setup.member_cache is not None else setup.directory / "members_initial"
+            home = (
+                setup.member_cache if setup.member_cache is not None else setup.directory / "members_initial"
+            )
             final = home / f"member_{k}"
             if not final.is_dir():
                 rng = np.random.default_rng([setup.seed, k])
@@ -269,7 +302,11 @@ class EnsembleGate(SafeGate):
 
         repo, root = setup.train_data
         total = len(_episode_lengths(repo, root))
-        base = np.ones(total) if setup.episode_weights is None else np.asarray(setup.episode_weights, dtype=np.float64)
+        base = (
+            np.ones(total)
+            if setup.episode_weights is None
+            else np.asarray(setup.episode_weights, dtype=np.float64)
+        )
         dirs = []
         for k, source in enumerate(self.member_dirs, start=1):
             rng = np.random.default_rng([setup.seed, k, setup.round_index])
@@ -293,7 +330,9 @@ class EnsembleGate(SafeGate):
 
     def _heldout_doubt(self, setup: GateSetup) -> np.ndarray:
         repo, root, episodes = setup.heldout_demos
-        member_actions = self.members.predict_frames(repo, root, episodes, setup.policy.config.base, setup.batch_size)
+        member_actions = self.members.predict_frames(
+            repo, root, episodes, setup.policy.config.base, setup.batch_size
+        )
         actions = np.concatenate([self.heldout["predictions"][None], member_actions])  # (K, N, D)
         self.heldout["doubt"] = actions.var(axis=0).mean(axis=1)
         self.heldout["mean_action"] = actions.mean(axis=0)
@@ -302,7 +341,11 @@ class EnsembleGate(SafeGate):
     def _set_chi(self, doubt: np.ndarray) -> None:
         if self.config.target_rate is not None:
             return  # set in round 0
-        self.threshold = float(self.config.chi) if self.config.chi is not None else float(np.quantile(doubt, self.config.novelty_quantile))
+        self.threshold = (
+            float(self.config.chi)
+            if self.config.chi is not None
+            else float(np.quantile(doubt, self.config.novelty_quantile))
+        )
         logger.info("%s: doubt threshold %.5f", self.name, self.threshold)
 
     def prepare(self, setup: GateSetup) -> None:
@@ -324,7 +367,9 @@ class EnsembleGate(SafeGate):
 
     # -- rule
     def begin_step(self, ctx: StepContext) -> None:
-        self._step_actions = np.concatenate([np.asarray(ctx.prediction, dtype=np.float64)[None], self.members.act(ctx.observation)])
+        self._step_actions = np.concatenate(
+            [np.asarray(ctx.prediction, dtype=np.float64)[None], self.members.act(ctx.observation)]
+        )
 
     def replan(self) -> None:
         self.members.reset()
@@ -365,23 +410,46 @@ class ThriftyGate(EnsembleGate):
         self.eps_h, self.eps_r = config.eps_h, config.eps_r
         self.q_nets: list[MLPHead] = []
         # This episode's steps (for the transitions and the per-episode refit) and all finished ones.
-        self._episode: dict[str, list] = {"features": [], "actions": [], "mean_actions": [], "doubt": [], "q": []}
-        self.transitions: dict[str, list] = {k: [] for k in ("features", "actions", "rewards", "next_features", "next_actions", "done")}
+        self._episode: dict[str, list] = {
+            "features": [],
+            "actions": [],
+            "mean_actions": [],
+            "doubt": [],
+            "q": [],
+        }
+        self.transitions: dict[str, list] = {
+            k: [] for k in ("features", "actions", "rewards", "next_features", "next_actions", "done")
+        }
         self.demo_transitions: Transitions | None = None
 
     def _demo_transitions(self, setup: GateSetup) -> Transitions:
         repo, root, episodes = setup.train_demos
-        frames = dataset_frames(setup.policy, setup.preprocessor, repo, root, episodes, setup.batch_size, predict=False)
-        return _transitions_of(frames["features"], frames["actions"], frames["actions"], frames["episode"], success=True)
+        frames = dataset_frames(
+            setup.policy, setup.preprocessor, repo, root, episodes, setup.batch_size, predict=False
+        )
+        return _transitions_of(
+            frames["features"], frames["actions"], frames["actions"], frames["episode"], success=True
+        )
 
     def _fit_q(self, setup: GateSetup) -> None:
         data = self.demo_transitions
         if self.transitions["features"]:
             own = Transitions(**{k: np.asarray(v) for k, v in self.transitions.items()})
-            data = Transitions(**{f: np.concatenate([getattr(data, f), getattr(own, f)]) for f in Transitions.__dataclass_fields__})
+            data = Transitions(
+                **{
+                    f: np.concatenate([getattr(data, f), getattr(own, f)])
+                    for f in Transitions.__dataclass_fields__
+                }
+            )
         in_dim = data.features.shape[1] + data.actions.shape[1]
         self.q_nets = [MLPHead(in_dim) for _ in range(2)]
-        loss = train_q_networks(self.q_nets, data, self.config.q_steps, seed=setup.seed + 31 * (setup.round_index + 2), gamma=self.config.gamma)
+        loss = train_q_networks(
+            self.q_nets,
+            data,
+            self.config.q_steps,
+            seed=setup.seed + 31 * (setup.round_index + 2),
+            gamma=self.config.gamma,
+        )
         logger.info("thrifty: Q-networks on %d transitions, TD loss %.4f", len(data.features), loss)
 
     def _heads(self) -> dict[str, MLPHead]:
@@ -404,7 +472,9 @@ class ThriftyGate(EnsembleGate):
         self.heldout = self._heldout_frames(setup)
         doubt = self._heldout_doubt(setup)
         self.beta_h = float(np.quantile(doubt, 1.0 - self.alpha_h))
-        self.beta_r = float(np.mean(np.sum((self.heldout["mean_action"] - self.heldout["actions"]) ** 2, axis=1)))
+        self.beta_r = float(
+            np.mean(np.sum((self.heldout["mean_action"] - self.heldout["actions"]) ** 2, axis=1))
+        )
         self.demo_transitions = self._demo_transitions(setup)
         self._fit_classifier(setup)  # not used by the rule; kept so the models dir is uniform
         self._fit_q(setup)
@@ -462,7 +532,10 @@ class ThriftyGate(EnsembleGate):
                 "eps_h": self.eps_h, "eps_r": self.eps_r}  # fmt: skip
 
     def arrays(self) -> dict[str, np.ndarray]:
-        return {**super().arrays(), **{f"transitions_{k}": np.asarray(v) for k, v in self.transitions.items()}}
+        return {
+            **super().arrays(),
+            **{f"transitions_{k}": np.asarray(v) for k, v in self.transitions.items()},
+        }
 
     def load_state(self, state: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
         super().load_state(state, arrays)

@@ -11,15 +11,21 @@ import hashlib
 import json
 import logging
 import shutil
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import draccus
 
 from lerobot_conformal.dagger.config import DaggerConfig
 from lerobot_conformal.envs.demos import DemosConfig, record_demos
-from lerobot_conformal.policies.conformal.wrapping import CalibrationSource, PolicyPath, WrapConfig, wrap_checkpoint
+from lerobot_conformal.policies.conformal.wrapping import (
+    CalibrationSource,
+    PolicyPath,
+    WrapConfig,
+    wrap_checkpoint,
+)
 from lerobot_conformal.recording import DatasetTarget
 from lerobot_conformal.training import train_policy
 
@@ -51,7 +57,6 @@ def load_policy(path: Path, device: str = "cpu"):
     return policy, pre, post
 
 
-
 def prepare_initial_policy(cfg: DaggerConfig, out: Path) -> InitialPolicy:
     """The conformal checkpoint the run starts from, at out/checkpoints/initial (trained and
     wrapped here if needed)."""
@@ -64,7 +69,14 @@ def prepare_initial_policy(cfg: DaggerConfig, out: Path) -> InitialPolicy:
         if base.type == "conformal":
             shutil.copytree(source.path, initial)
         else:
-            wrap_checkpoint(WrapConfig(policy=PolicyPath(source.path), output_dir=initial, conformal=cfg.conformal, device=source.device))
+            wrap_checkpoint(
+                WrapConfig(
+                    policy=PolicyPath(source.path),
+                    output_dir=initial,
+                    conformal=cfg.conformal,
+                    device=source.device,
+                )
+            )
         return InitialPolicy(initial)
     n_train, n_calib = source.demos, source.calibration_demos
     base_config = fresh_base_config(source)
@@ -72,7 +84,9 @@ def prepare_initial_policy(cfg: DaggerConfig, out: Path) -> InitialPolicy:
     home = cache if cache is not None else out
     demos_target = DatasetTarget(repo_id=f"{cfg.dataset.repo_id}_demos", root=str(home / "demos"))
     with _cache_lock(cache):
-        checkpoint = _cached_or_new_base(cfg, source, base_config, cache, home, demos_target, n_train, n_calib)
+        checkpoint = _cached_or_new_base(
+            cfg, source, base_config, cache, home, demos_target, n_train, n_calib
+        )
     heldout = list(range(n_train, n_train + n_calib))
     calibration = CalibrationSource()
     if n_calib:
@@ -131,7 +145,9 @@ def check_threshold_source(cfg: DaggerConfig) -> None:
         return
     config = Path(cfg.policy.path) / "config.json"
     if not config.exists():
-        raise FileNotFoundError(f"--policy.path={cfg.policy.path} has no config.json: not a lerobot checkpoint")
+        raise FileNotFoundError(
+            f"--policy.path={cfg.policy.path} has no config.json: not a lerobot checkpoint"
+        )
     kind = json.loads(config.read_text()).get("type")
     if kind != "conformal":
         raise ValueError(
@@ -185,9 +201,11 @@ def fresh_base_config(source) -> Any:
 
 
 def _with_env_normalised(config):
-    config.normalization_mapping = {**config.normalization_mapping, "ENV": config.normalization_mapping["STATE"]}
+    config.normalization_mapping = {
+        **config.normalization_mapping,
+        "ENV": config.normalization_mapping["STATE"],
+    }
     return config
-
 
 
 def fresh(path: Path) -> Path:

@@ -118,7 +118,9 @@ class DaggerConfig:
 
     def __post_init__(self) -> None:
         if self.rounds < 1 or self.episodes_per_round < 1:
-            raise ValueError(f"rounds and episodes_per_round must be >= 1, got {self.rounds}, {self.episodes_per_round}")
+            raise ValueError(
+                f"rounds and episodes_per_round must be >= 1, got {self.rounds}, {self.episodes_per_round}"
+            )
         if self.finetune_steps < 0:
             raise ValueError(f"finetune_steps must be >= 0, got {self.finetune_steps}")
         if not 0 < self.finetune_recency <= 1:
@@ -139,7 +141,12 @@ class DaggerConfig:
                 f"gate.tau_scale with --conformal.spread={self.conformal.spread}: the warm start it scales is in raw "
                 "units, the normalised intervals are not. Give the threshold: --gate.tau=<width>"
             )
-        if self.gate.type == "conformal" and self.gate.scales_warm_start and self.policy.path is None and self.policy.calibration_demos == 0:
+        if (
+            self.gate.type == "conformal"
+            and self.gate.scales_warm_start
+            and self.policy.path is None
+            and self.policy.calibration_demos == 0
+        ):
             raise ValueError(
                 "gate.tau_scale sets tau relative to the split-conformal warm start, which needs held-out demos: "
                 "keep --policy.calibration_demos > 0, or give the threshold: --gate.tau=<width>"

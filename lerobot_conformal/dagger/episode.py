@@ -113,7 +113,9 @@ def run_episode(run: EpisodeContext, index: int, round_index: int = 0) -> Episod
     p_h = cfg.gate.p_h
     p_floor = policy.config.conformal.p_min
     control, segment, was_labelled = QuerySource.NONE, 0, False
-    result = EpisodeResult(index, expert.strategy, seed, False, 0, [], [], [], [], [], policy.intervals.group_names)
+    result = EpisodeResult(
+        index, expert.strategy, seed, False, 0, [], [], [], [], [], policy.intervals.group_names
+    )
     chunks_before, extra_before = policy.chunks_predicted, gate.extra_forward_passes
     info: dict = {}
     for t in range(world.max_steps):
@@ -139,7 +141,13 @@ def run_episode(run: EpisodeContext, index: int, round_index: int = 0) -> Episod
             if not 0.0 <= p_r <= 1.0:
                 raise ValueError(f"gate {gate.name!r} returned p_r = {p_r}, outside [0, 1]")
             p_t = 1.0 - (1.0 - p_r) * (1.0 - p_h)
-            source = QuerySource.ROBOT if robot_coin < p_r else QuerySource.HUMAN if human_coin < p_h else QuerySource.NONE
+            source = (
+                QuerySource.ROBOT
+                if robot_coin < p_r
+                else QuerySource.HUMAN
+                if human_coin < p_h
+                else QuerySource.NONE
+            )
             control, segment = source, 0
         else:
             p_r, p_t, source = 1.0, 1.0, control  # the expert holds control: a certain label
@@ -152,13 +160,17 @@ def run_episode(run: EpisodeContext, index: int, round_index: int = 0) -> Episod
             covered_groups = policy.observe(expert_action, p_t)["group_covered"]
             segment += 1
             if segment >= cfg.gate.handover_steps and (
-                control == QuerySource.HUMAN or segment >= cfg.gate.max_segment or gate.hand_back(step, expert_action)
+                control == QuerySource.HUMAN
+                or segment >= cfg.gate.max_segment
+                or gate.hand_back(step, expert_action)
             ):
                 control = QuerySource.NONE
         else:
             executed = robot_action
             policy.observe(None, max(p_t, p_floor))  # a step with no label still counts
-            covered_groups = policy.intervals.group_contains(interval, 0, expert_action)  # sim truth, not fed back
+            covered_groups = policy.intervals.group_contains(
+                interval, 0, expert_action
+            )  # sim truth, not fed back
         gate.end_step(step, executed, expert_action if labelled else None, int(source))
         result.decision_seconds += time.perf_counter() - started
         covered = bool(np.all(covered_groups))
@@ -197,7 +209,9 @@ def run_episode(run: EpisodeContext, index: int, round_index: int = 0) -> Episod
     if run.viz is not None:
         run.viz.flush()
     result.steps = len(result.frames)
-    result.forward_passes = (policy.chunks_predicted - chunks_before) + (gate.extra_forward_passes - extra_before)
+    result.forward_passes = (policy.chunks_predicted - chunks_before) + (
+        gate.extra_forward_passes - extra_before
+    )
     for frame in result.frames:
         frame["episode_success"] = np.array([result.success])
     return result

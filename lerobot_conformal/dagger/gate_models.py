@@ -51,7 +51,9 @@ class MLPHead(nn.Module):
     def __init__(self, in_dim: int, hidden: int = 128) -> None:
         super().__init__()
         self.in_dim = in_dim
-        self.net = nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+        self.net = nn.Sequential(
+            nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1)
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.sigmoid(self.net(x)).squeeze(-1)
@@ -148,7 +150,9 @@ def dataset_frames(policy, preprocessor, repo_id: str, root: str | Path, episode
     from lerobot_conformal.calibration import dataset_batches
 
     features, actions, predictions, episode, last = [], [], [], [], []
-    for observation, target, pad, index in dataset_batches(policy.config.base, repo_id, root, episodes, batch_size):
+    for observation, target, pad, index in dataset_batches(
+        policy.config.base, repo_id, root, episodes, batch_size
+    ):
         batch = preprocessor(observation)
         features.append(state_features(batch))
         actions.append(target[:, 0])
@@ -201,10 +205,14 @@ class EnsembleMembers:
         actions = []
         with torch.no_grad():
             for policy, pre, post in zip(self.policies, self.pre, self.post):
-                actions.append(post(policy.select_action(pre(dict(observation))))[0].cpu().numpy().astype(np.float64))
+                actions.append(
+                    post(policy.select_action(pre(dict(observation))))[0].cpu().numpy().astype(np.float64)
+                )
         return np.stack(actions)
 
-    def predict_frames(self, repo_id: str, root: str | Path, episodes: list[int], base_config, batch_size: int = 64) -> np.ndarray:
+    def predict_frames(
+        self, repo_id: str, root: str | Path, episodes: list[int], base_config, batch_size: int = 64
+    ) -> np.ndarray:
         """(K - 1, N, D): every member's first predicted action on every frame (real units)."""
         from lerobot_conformal.calibration import dataset_batches
 

@@ -80,7 +80,9 @@ class GateSetup:
 class GateConfig(draccus.ChoiceRegistry, abc.ABC):
     """Settings every gate shares. `--gate.type=NAME` picks the gate (default: conformal)."""
 
-    p_h: float = 0.2  # probability per step that the (simulated) human steps in on their own (the paper's minimum)
+    p_h: float = (
+        0.2  # probability per step that the (simulated) human steps in on their own (the paper's minimum)
+    )
     handover_steps: int = 1  # once the expert takes over it keeps control at least this many steps
     max_segment: int = 50  # a switch the robot asked for ends after this many expert steps at the latest
     # Budget matching: set the gate's threshold during round 0 so that a share target_rate of
@@ -106,7 +108,9 @@ class GateConfig(draccus.ChoiceRegistry, abc.ABC):
             if not 0.0 < self.target_rate < 1.0:
                 raise ValueError(f"gate.target_rate must be in (0, 1) or null, got {self.target_rate}")
             if not self.has_threshold:
-                raise ValueError(f"gate.type={self.type} has no threshold to calibrate: leave gate.target_rate unset")
+                raise ValueError(
+                    f"gate.type={self.type} has no threshold to calibrate: leave gate.target_rate unset"
+                )
 
     has_threshold: ClassVar[bool] = True
     needs_demos: ClassVar[bool] = False  # its models train on held-out demos of the base
@@ -327,7 +331,9 @@ class ConformalGate(Gate):
                     "give the threshold directly: --gate.tau=<width>"
                 )
             self.threshold = float(cfg.tau_scale * u0)
-            logger.info("tau = %.4f (gate.tau_scale %.2f x warm-start u_t %.4f)", self.threshold, cfg.tau_scale, u0)
+            logger.info(
+                "tau = %.4f (gate.tau_scale %.2f x warm-start u_t %.4f)", self.threshold, cfg.tau_scale, u0
+            )
         else:
             self.threshold = float(ask.tau)
         self.write_rule(setup.policy)
@@ -358,5 +364,3 @@ def gate_names() -> list[str]:
 
 def make_gate(config: GateConfig) -> Gate:
     return config.build()
-
-

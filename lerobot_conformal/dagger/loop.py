@@ -29,7 +29,12 @@ from tqdm import tqdm
 
 from lerobot_conformal.calibration import calibration_pairs
 from lerobot_conformal.dagger.autonomy import AutonomyEvaluator
-from lerobot_conformal.dagger.bootstrap import check_threshold_source, fresh, load_policy, prepare_initial_policy
+from lerobot_conformal.dagger.bootstrap import (
+    check_threshold_source,
+    fresh,
+    load_policy,
+    prepare_initial_policy,
+)
 from lerobot_conformal.dagger.config import DaggerConfig
 from lerobot_conformal.dagger.episode import EpisodeContext, run_episode
 from lerobot_conformal.dagger.gates import Gate, GateSetup, make_gate
@@ -37,7 +42,14 @@ from lerobot_conformal.dagger.report import write_report
 from lerobot_conformal.dagger.state import RunState
 from lerobot_conformal.envs.worlds import get_world
 from lerobot_conformal.recording import (
-    DatasetTarget, base_frame, copy_demos, deployment_features, image_shape_of, intervened_segments, open_dataset, push,
+    DatasetTarget,
+    base_frame,
+    copy_demos,
+    deployment_features,
+    image_shape_of,
+    intervened_segments,
+    open_dataset,
+    push,
 )  # fmt: skip
 from lerobot_conformal.training import train_policy
 
@@ -59,7 +71,9 @@ class Run:
             repo_id=cfg.dataset.repo_id, root=cfg.dataset.root or str(self.out / "dataset"),
             push_to_hub=cfg.dataset.push_to_hub, private=cfg.dataset.private, tags=cfg.dataset.tags,
         )  # fmt: skip
-        self.train_target = DatasetTarget(repo_id=f"{cfg.dataset.repo_id}_train", root=str(self.out / "train_data"))
+        self.train_target = DatasetTarget(
+            repo_id=f"{cfg.dataset.repo_id}_train", root=str(self.out / "train_data")
+        )
 
     def load_state(self) -> dict:
         return json.loads(self.state_path.read_text())
@@ -103,7 +117,9 @@ def start_run(run: Run) -> tuple[RunState, tuple, Gate]:
     """A new run: the initial policy, its gate prepared, state.json written."""
     cfg, out = run.cfg, run.out
     if out.exists() and any(out.iterdir()):
-        raise FileExistsError(f"output_dir {out} exists and is not empty: pass --resume=true or another --output_dir")
+        raise FileExistsError(
+            f"output_dir {out} exists and is not empty: pass --resume=true or another --output_dir"
+        )
     check_threshold_source(cfg)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(draccus.encode(cfg), indent=2, default=str))
@@ -112,7 +128,9 @@ def start_run(run: Run) -> tuple[RunState, tuple, Gate]:
     demos = None
     if initial.demos_repo_id is not None:
         demos = [initial.demos_repo_id, str(initial.demos_root), initial.train_episodes]
-    state = RunState(cfg.world, cfg.gate.type, str(out / "live"), demos=demos, heldout_demos=initial.heldout_episodes)
+    state = RunState(
+        cfg.world, cfg.gate.type, str(out / "live"), demos=demos, heldout_demos=initial.heldout_episodes
+    )
     gate = make_gate(cfg.gate)
     gate.prepare(run.gate_setup(state, policy, pre, base_config=initial.base_config, cache=initial.cache))
     gate.save(run.gate_dir)
@@ -129,7 +147,9 @@ def resume_run(run: Run) -> tuple[RunState, tuple, Gate]:
     if state.config_world != cfg.world:
         raise ValueError(f"the run in {run.out} is for world {state.config_world!r}, not {cfg.world!r}")
     if state.gate != cfg.gate.type:
-        raise ValueError(f"the run in {run.out} uses gate {state.gate!r}, not {cfg.gate.type!r}: pass --gate.type={state.gate}")
+        raise ValueError(
+            f"the run in {run.out} uses gate {state.gate!r}, not {cfg.gate.type!r}: pass --gate.type={state.gate}"
+        )
     gate = make_gate(cfg.gate)
     gate.load(run.gate_dir)
     return state, load_policy(Path(state.live), cfg.policy.device), gate
@@ -144,7 +164,9 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
     env = world.make_env(cfg.images)
     expert = world.make_expert(cfg.shift.before)
     image_shape = image_shape_of(world, env, cfg.images, 0)
-    deploy = open_dataset(world, run.deploy_target, cfg.images, image_shape, deployment_features(world.action_dim), cfg.resume)
+    deploy = open_dataset(
+        world, run.deploy_target, cfg.images, image_shape, deployment_features(world.action_dim), cfg.resume
+    )
     train_target = run.train_target
     train_exists = train_target.resolved_root().exists()
     train = open_dataset(world, train_target, cfg.images, image_shape, None, cfg.resume)
@@ -181,7 +203,12 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
                 continue
             gate.start_round(r)
             first, stop = r * cfg.episodes_per_round, (r + 1) * cfg.episodes_per_round
-            bar = tqdm(range(max(first, state.next_episode), stop), desc=f"round {r}", unit="ep", disable=not progress)
+            bar = tqdm(
+                range(max(first, state.next_episode), stop),
+                desc=f"round {r}",
+                unit="ep",
+                disable=not progress,
+            )
             for k in bar:
                 result = run_episode(episode, k, r)
                 segments = intervened_segments(result.frames)
@@ -192,7 +219,10 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
                     deploy.save_episode()
                 # Every k-th episode of a round is held out of that round's fine-tune (all its
                 # segments), to re-warm-start the trackers for the fine-tuned policy.
-                held_out = cfg.recalibration_every > 0 and (k - first) % cfg.recalibration_every == cfg.recalibration_every - 1
+                held_out = (
+                    cfg.recalibration_every > 0
+                    and (k - first) % cfg.recalibration_every == cfg.recalibration_every - 1
+                )
                 for segment in segments:
                     for frame in segment:
                         train.add_frame(base_frame(frame))
@@ -208,11 +238,17 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
                 state.live = str(out / "live")
                 state.next_episode = k + 1
                 state.save(run.state_path)
-                bar.set_postfix(success=summary["success"], labels=summary["labels"], u=f"{np.mean(result.uncertainty):.3f}")
+                bar.set_postfix(
+                    success=summary["success"],
+                    labels=summary["labels"],
+                    u=f"{np.mean(result.uncertainty):.3f}",
+                )
             # Fine-tune between rounds on demos + every intervened segment so far, from the
             # policy as deployed (its IQT state included) to the next round's.
             train.finalize()
-            deployed = run.save_policy(episode.policy, pre, post, out / "checkpoints" / f"round_{r:02d}_deployed")
+            deployed = run.save_policy(
+                episode.policy, pre, post, out / "checkpoints" / f"round_{r:02d}_deployed"
+            )
             weights = None
             if cfg.finetune_steps > 0 and train.meta.total_episodes > 0:
                 weights = finetune_weights(state, train.meta.total_episodes, r, cfg.finetune_recency)
@@ -222,7 +258,9 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
                     pretrained_path=deployed, batch_size=cfg.batch_size, seed=cfg.seed + r, episode_weights=weights,
                 )  # fmt: skip
                 policy, pre, post = load_policy(checkpoint, cfg.policy.device)
-                state.recalibrated[str(r)] = recalibrate_after_finetune(policy, pre, train_target, state.heldout.get(str(r), []), r, cfg)
+                state.recalibrated[str(r)] = recalibrate_after_finetune(
+                    policy, pre, train_target, state.heldout.get(str(r), []), r, cfg
+                )
                 gate.refit(run.gate_setup(state, policy, pre, round_index=r, episode_weights=weights))
                 gate.save(run.gate_dir)
             round_checkpoint = run.save_policy(policy, pre, post, out / "checkpoints" / f"round_{r:02d}")
@@ -260,7 +298,13 @@ def recalibrate_after_finetune(policy, preprocessor, train_target: DatasetTarget
     if not heldout:
         return None
     predictions, targets, valid = calibration_pairs(
-        policy, preprocessor, train_target.repo_id, str(train_target.resolved_root()), heldout, cfg.batch_size, progress=False
+        policy,
+        preprocessor,
+        train_target.repo_id,
+        str(train_target.resolved_root()),
+        heldout,
+        cfg.batch_size,
+        progress=False,
     )
     moved = policy.intervals.recalibrate(predictions, targets, valid, min_count=cfg.recalibration_min_pairs)
     logger.info("round %d: trackers %s from %d held-out frames (fewest pairs at a horizon: %d)", round_index,
@@ -280,7 +324,9 @@ def finetune_weights(state: RunState, episodes: int, current_round: int, recency
     return weights
 
 
-def recency_weights(train_rounds: list[int], episodes: int, current_round: int, recency: float) -> np.ndarray | None:
+def recency_weights(
+    train_rounds: list[int], episodes: int, current_round: int, recency: float
+) -> np.ndarray | None:
     """Sampling weight of every training episode for the fine-tune after `current_round`:
     recency ** age in rounds (demos count as round -1); None when recency = 1 (uniform).
 
@@ -290,7 +336,11 @@ def recency_weights(train_rounds: list[int], episodes: int, current_round: int, 
         return None
     rounds = list(train_rounds)[:episodes]
     if len(rounds) < episodes:  # episodes saved but not yet in state.json (an interrupted run)
-        logger.warning("%d training episodes have no recorded round; counting them as round %d", episodes - len(rounds), current_round)
+        logger.warning(
+            "%d training episodes have no recorded round; counting them as round %d",
+            episodes - len(rounds),
+            current_round,
+        )
         rounds += [current_round] * (episodes - len(rounds))
     age = np.maximum(current_round - np.asarray(rounds, dtype=np.float64), 0.0)
     return np.power(recency, age)

@@ -18,7 +18,7 @@ def round_metrics(episodes: list[dict], rounds: int) -> list[dict[str, Any]]:
             continue
         steps = np.array([e["steps"] for e in eps], dtype=float)
 
-        def weighted(key: str) -> float:
+        def weighted(key: str, eps=eps, steps=steps) -> float:
             return float(np.sum([e[key] * e["steps"] for e in eps]) / steps.sum())
 
         metrics.append(
@@ -39,7 +39,9 @@ def round_metrics(episodes: list[dict], rounds: int) -> list[dict[str, Any]]:
                 # Measured cost of deciding: forward passes of the policy and of the gate's own
                 # policies (ensemble members), and time in policy, intervals and gate, per step.
                 "forward_passes_per_step": _per_step(eps, "forward_passes"),
-                "ms_per_step": None if _per_step(eps, "decision_seconds") is None else 1000 * _per_step(eps, "decision_seconds"),
+                "ms_per_step": None
+                if _per_step(eps, "decision_seconds") is None
+                else 1000 * _per_step(eps, "decision_seconds"),
             }
         )
     return metrics
@@ -62,7 +64,10 @@ def group_coverage(episodes: list[dict]) -> dict[str, dict[str, float | None]]:
     labels = sum(e["labels"] for e in eps)
     out = {}
     for name in eps[0]["group_coverage"]:
-        total = {k: sum(e["group_coverage"][name][k] for e in eps) for k in ("hits", "labelled_hits", "weighted_misses")}
+        total = {
+            k: sum(e["group_coverage"][name][k] for e in eps)
+            for k in ("hits", "labelled_hits", "weighted_misses")
+        }
         out[name] = {
             "all_steps": total["hits"] / steps,
             "labelled": total["labelled_hits"] / labels if labels else None,
@@ -103,7 +108,12 @@ def write_report(run, cfg, interrupted: bool = False) -> dict:
         "world": cfg.world,
         "gate": cfg.gate.type,
         "tau": gate_threshold(run) if cfg.gate.type == "conformal" else None,
-        "shift": {"kind": cfg.shift.kind, "before": cfg.shift.before, "after": cfg.shift.after, "at_episode": cfg.shift.at_episode},
+        "shift": {
+            "kind": cfg.shift.kind,
+            "before": cfg.shift.before,
+            "after": cfg.shift.after,
+            "at_episode": cfg.shift.at_episode,
+        },
         "shift_round": shift_round(cfg),
         # The gate's threshold as used (conformal: tau on u_t), from its saved state.
         "threshold": gate_threshold(run),
@@ -131,7 +141,9 @@ def write_report(run, cfg, interrupted: bool = False) -> dict:
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for m in rounds:
-        cost = " | ".join("-" if m[k] is None else f"{m[k]:.3f}" for k in ("forward_passes_per_step", "ms_per_step"))
+        cost = " | ".join(
+            "-" if m[k] is None else f"{m[k]:.3f}" for k in ("forward_passes_per_step", "ms_per_step")
+        )
         lines.append(
             f"| {m['round']} | {m['success_rate']:.2f} | {m['action_error']:.4f} | {m['coverage']:.3f} | {m['mean_width']:.4f} | "
             f"{m['queries_robot']} | {m['queries_human']} | {m['labels']} | {cost} | {', '.join(m['strategies'])} |"
@@ -161,9 +173,14 @@ def write_report(run, cfg, interrupted: bool = False) -> dict:
             "| --- | --- | --- | --- | --- |",
         ]
         for name, a in evaluated:
-            lines.append(f"| {name} | {a['strategy']} | {a['success_rate']:.2f} | {a['current_strategy_rate']:.2f} | {a['action_error']:.4f} |")
+            lines.append(
+                f"| {name} | {a['strategy']} | {a['success_rate']:.2f} | {a['current_strategy_rate']:.2f} | {a['action_error']:.4f} |"
+            )
     if interrupted or not report["complete"]:
-        lines += ["", f"**Incomplete**: {len(episodes)} of {cfg.total_episodes} episodes; resume with `--resume=true`."]
+        lines += [
+            "",
+            f"**Incomplete**: {len(episodes)} of {cfg.total_episodes} episodes; resume with `--resume=true`.",
+        ]
     lines += ["", "![run](report.png)", ""]
     (out / "report.md").write_text("\n".join(lines))
     return report
@@ -221,13 +238,27 @@ def plot_report(episodes: list[dict], rounds: list[dict], report: dict, path: Pa
         autonomous.append((len(rounds), report["final_autonomous"]))  # after the last fine-tune
     if autonomous:
         x = [k for k, _ in autonomous]
-        ax_r.plot(x, [a["success_rate"] for _, a in autonomous], "D-", color="tab:purple", label="autonomous success")
+        ax_r.plot(
+            x,
+            [a["success_rate"] for _, a in autonomous],
+            "D-",
+            color="tab:purple",
+            label="autonomous success",
+        )
         ax_r.plot(x, [a["current_strategy_rate"] for _, a in autonomous], "v:", color="tab:brown",
                   label="autonomous: follows current strategy")  # fmt: skip
     ax_r.set_ylim(0, 1.05)
-    ax_r.set_xlabel("round (autonomous points: the policy deployed in that round; last: after the final fine-tune)")
+    ax_r.set_xlabel(
+        "round (autonomous points: the policy deployed in that round; last: after the final fine-tune)"
+    )
     ax2 = ax_r.twinx()
-    ax2.plot(r, [m["action_error"] for m in rounds], "^--", color="tab:green", label="action error to current expert")
+    ax2.plot(
+        r,
+        [m["action_error"] for m in rounds],
+        "^--",
+        color="tab:green",
+        label="action error to current expert",
+    )
     ax2.set_ylabel("action error")
     if report["shift_round"] is not None:
         ax_r.axvline(report["shift_round"] - 0.5, color="tab:orange", lw=2)

@@ -20,7 +20,9 @@ class RunState:
     heldout_demos: list[int] | None = None
     # train_rounds[i]: the round training episode i was labelled in (demos: -1).
     train_rounds: list[int] = field(default_factory=list)
-    heldout: dict[str, list[int]] = field(default_factory=dict)  # round -> training episodes held out of its fine-tune
+    heldout: dict[str, list[int]] = field(
+        default_factory=dict
+    )  # round -> training episodes held out of its fine-tune
     recalibrated: dict[str, bool | None] = field(default_factory=dict)  # round -> trackers re-warm-started?
     autonomous: dict[str, dict] = field(default_factory=dict)  # round -> gate-off evaluation of its policy
 

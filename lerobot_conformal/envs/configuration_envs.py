@@ -37,7 +37,9 @@ class ConformalReachEnvConfig(EnvConfig):
 
     def __post_init__(self) -> None:
         if self.obs_type == "pixels_agent_pos":
-            self.features["pixels/overview"] = PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3))
+            self.features["pixels/overview"] = PolicyFeature(
+                type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3)
+            )
 
     @property
     def package_name(self) -> str:
@@ -49,4 +51,8 @@ class ConformalReachEnvConfig(EnvConfig):
 
     @property
     def gym_kwargs(self) -> dict:
-        return {"obs_type": self.obs_type, "image_size": self.image_size, "max_episode_steps": self.episode_length}
+        return {
+            "obs_type": self.obs_type,
+            "image_size": self.image_size,
+            "max_episode_steps": self.episode_length,
+        }

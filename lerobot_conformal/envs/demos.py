@@ -57,12 +57,16 @@ def record_demos(cfg: DemosConfig, progress: bool = True) -> dict:
     start = time.perf_counter()
     dataset = create_dataset(world, cfg.dataset, cfg.images, image_shape_of(world, env, cfg.images, cfg.seed))
     kept, attempts, successes = 0, 0, 0
-    bar = tqdm(total=cfg.episodes, desc=f"demos {world.name}/{expert.strategy}", unit="ep", disable=not progress)
+    bar = tqdm(
+        total=cfg.episodes, desc=f"demos {world.name}/{expert.strategy}", unit="ep", disable=not progress
+    )
     try:
         seed = cfg.seed
         while kept < cfg.episodes:
             if attempts >= 3 * cfg.episodes + 10:
-                raise RuntimeError(f"the expert failed too often: {successes} successes in {attempts} attempts")
+                raise RuntimeError(
+                    f"the expert failed too often: {successes} successes in {attempts} attempts"
+                )
             obs, _ = world.reset(env, seed)
             seed += 1
             attempts += 1
@@ -72,7 +76,9 @@ def record_demos(cfg: DemosConfig, progress: bool = True) -> dict:
                 dataset.add_frame(make_frame(world, env, obs, action, cfg.images))
                 executed = action
                 if cfg.noise > 0:
-                    executed = np.clip(action + noise_rng.normal(0.0, 1.0, action.shape) * noise_scale, low, high).astype(np.float32)
+                    executed = np.clip(
+                        action + noise_rng.normal(0.0, 1.0, action.shape) * noise_scale, low, high
+                    ).astype(np.float32)
                 obs, _, terminated, truncated, info = env.step(executed)
                 if terminated or truncated:
                     break

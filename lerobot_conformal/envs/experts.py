@@ -144,7 +144,15 @@ class PickExpert:
             gripper_command = 0.0 if gripper > 0.05 else 1.0
         elif np.linalg.norm(xy_error) > 0.008 or tcp[2] > grasp_z + hover + 0.02:
             # go above the cube at hover height (descending only once aligned)
-            target = np.array([cube[0], cube[1], max(grasp_z + hover, tcp[2] - 0.05) if np.linalg.norm(xy_error) > 0.02 else grasp_z + hover])
+            target = np.array(
+                [
+                    cube[0],
+                    cube[1],
+                    max(grasp_z + hover, tcp[2] - 0.05)
+                    if np.linalg.norm(xy_error) > 0.02
+                    else grasp_z + hover,
+                ]
+            )
             gripper_command = 0.0 if gripper > 0.05 else 1.0
         else:
             target = np.array([cube[0], cube[1], grasp_z])

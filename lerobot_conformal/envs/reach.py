@@ -108,15 +108,21 @@ class ConformalReachEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         options = options or {}
-        offset = np.asarray(options.get("layout_offset", (0.0, 0.0)), dtype=np.float64)  # (dx goal, dy goal/pillar)
+        offset = np.asarray(
+            options.get("layout_offset", (0.0, 0.0)), dtype=np.float64
+        )  # (dx goal, dy goal/pillar)
         if offset.shape != (2,) or not np.isfinite(offset).all():
-            raise ValueError(f"layout_offset must be two finite numbers (dx, dy), got {options.get('layout_offset')}")
+            raise ValueError(
+                f"layout_offset must be two finite numbers (dx, dy), got {options.get('layout_offset')}"
+            )
         rng = self.np_random
         L = self.layout
         u = lambda r: float(rng.uniform(*r))  # noqa: E731
         start = np.array([u(L.start_x), u(L.start_y), u(L.start_z), u((-0.3, 0.3))])
         self.goal = np.array([u(L.goal_x) + offset[0], u(L.goal_y) + offset[1], u(L.goal_z), u(L.goal_yaw)])
-        self.pillar = np.array([u(L.pillar_x), u(L.pillar_y) + offset[1] / 2, u(L.pillar_radius), u(L.pillar_height)])
+        self.pillar = np.array(
+            [u(L.pillar_x), u(L.pillar_y) + offset[1] / 2, u(L.pillar_radius), u(L.pillar_height)]
+        )
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[:4] = start
         self.data.ctrl[:4] = start
@@ -126,7 +132,12 @@ class ConformalReachEnv(gym.Env):
         self.model.geom_rbound[self._obstacle_geom] = float(np.hypot(size[0], size[1]))
         self.data.mocap_pos[self._obstacle_mocap] = (self.pillar[0], self.pillar[1], 0.0)
         self.data.mocap_pos[self._goal_mocap] = self.goal[:3]
-        self.data.mocap_quat[self._goal_mocap] = (np.cos(self.goal[3] / 2), 0.0, 0.0, np.sin(self.goal[3] / 2))
+        self.data.mocap_quat[self._goal_mocap] = (
+            np.cos(self.goal[3] / 2),
+            0.0,
+            0.0,
+            np.sin(self.goal[3] / 2),
+        )
         mujoco.mj_forward(self.model, self.data)
         self.collided = False
         return self._observation(), self._info()
@@ -181,7 +192,12 @@ class ConformalReachEnv(gym.Env):
         distance = float(np.linalg.norm(self.data.qpos[:3] - self.goal[:3]))
         yaw_error = abs(self._yaw_error())
         success = distance < self.success_tolerance and yaw_error < self.yaw_tolerance and not self.collided
-        return {"is_success": success, "collision": self.collided, "distance": distance, "yaw_error": yaw_error}
+        return {
+            "is_success": success,
+            "collision": self.collided,
+            "distance": distance,
+            "yaw_error": yaw_error,
+        }
 
     def _observation(self) -> dict[str, np.ndarray]:
         obs = {

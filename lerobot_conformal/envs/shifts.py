@@ -40,7 +40,9 @@ class ShiftSchedule:
     def validate_strategies(self, valid: tuple[str, ...]) -> None:
         for name in (self.before, self.after):
             if name not in valid:
-                raise ValueError(f"unknown strategy {name!r} in the shift schedule; valid strategies: {list(valid)}")
+                raise ValueError(
+                    f"unknown strategy {name!r} in the shift schedule; valid strategies: {list(valid)}"
+                )
 
     def probability_after(self, episode: int) -> float:
         """Probability that `episode` uses the new strategy."""

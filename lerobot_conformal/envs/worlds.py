@@ -13,8 +13,9 @@ helpers take (env, obs).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable, ClassVar
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -60,7 +61,9 @@ class World:
     def make_expert(self, strategy: str | None = None, **params):
         strategy = strategy or self.strategies[0]
         if strategy not in self.strategies:
-            raise ValueError(f"unknown {self.name} strategy {strategy!r}; valid strategies: {list(self.strategies)}")
+            raise ValueError(
+                f"unknown {self.name} strategy {strategy!r}; valid strategies: {list(self.strategies)}"
+            )
         return self.expert_class(strategy=strategy, **params)
 
     def reset(self, env: gym.Env, seed: int, layout_offset: tuple[float, float] = (0.0, 0.0)):
@@ -75,7 +78,9 @@ class World:
     def state_observation(self, env: gym.Env, obs: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
         """(observation.state, observation.environment_state) as float32 arrays."""
         full = self.expert_observation(env, obs)
-        return np.asarray(full["agent_pos"], dtype=np.float32), np.asarray(full["environment_state"], dtype=np.float32)
+        return np.asarray(full["agent_pos"], dtype=np.float32), np.asarray(
+            full["environment_state"], dtype=np.float32
+        )
 
     def images(self, obs: dict[str, Any]) -> dict[str, np.ndarray]:
         pixels = obs.get("pixels")
@@ -87,11 +92,17 @@ class World:
     def success(info: dict[str, Any]) -> bool:
         return bool(info.get("is_success", info.get("succeed", False)))
 
-    def dataset_features(self, images: bool, image_shape: tuple[int, int, int] | None = None) -> dict[str, dict]:
+    def dataset_features(
+        self, images: bool, image_shape: tuple[int, int, int] | None = None
+    ) -> dict[str, dict]:
         """LeRobotDataset features of this world's frames (lerobot's names and dtypes)."""
         features = {
             "observation.state": {"dtype": "float32", "shape": (self.state_dim,), "names": None},
-            "observation.environment_state": {"dtype": "float32", "shape": (self.env_state_dim,), "names": None},
+            "observation.environment_state": {
+                "dtype": "float32",
+                "shape": (self.env_state_dim,),
+                "names": None,
+            },
             "action": {"dtype": "float32", "shape": (self.action_dim,), "names": None},
         }
         if images:
@@ -149,7 +160,10 @@ class PickWorld(World):
         if "environment_state" in obs:
             return obs
         inner = env.unwrapped  # gym_hil's image observation has no cube position
-        return {**obs, "environment_state": np.asarray(inner._data.sensor("block_pos").data, dtype=np.float32)}
+        return {
+            **obs,
+            "environment_state": np.asarray(inner._data.sensor("block_pos").data, dtype=np.float32),
+        }
 
 
 class SeedGlobalRandom(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -185,13 +199,17 @@ def _fast_offscreen_rendering(env: gym.Env) -> gym.Env:
 def _make_pick(images: bool) -> gym.Env:
     import gym_hil  # noqa: F401  (registers gym_hil/*)
 
-    return SeedGlobalRandom(_fast_offscreen_rendering(gym.make(
-        "gym_hil/PandaPickCube-v0",
-        reset_delay_seconds=0.0,
-        random_block_position=True,
-        image_obs=images,
-        render_mode="rgb_array",
-    )))
+    return SeedGlobalRandom(
+        _fast_offscreen_rendering(
+            gym.make(
+                "gym_hil/PandaPickCube-v0",
+                reset_delay_seconds=0.0,
+                random_block_position=True,
+                image_obs=images,
+                render_mode="rgb_array",
+            )
+        )
+    )
 
 
 _WORLDS: dict[str, tuple[type[World], dict[str, Any]]] = {

@@ -30,7 +30,10 @@ def main(cfg: BenchConfig) -> None:
     try:
         result = run_grid(cfg)
     except KeyboardInterrupt:
-        print(f"\ninterrupted; rerun the same command to continue (finished runs are kept in {cfg.output_dir})", file=sys.stderr)
+        print(
+            f"\ninterrupted; rerun the same command to continue (finished runs are kept in {cfg.output_dir})",
+            file=sys.stderr,
+        )
         sys.exit(130)
     print(f"{result['done']} finished runs in {result['records']}")
     for name, error in result["failed"].items():

@@ -40,7 +40,9 @@ def main(cfg: DaggerConfig) -> None:
             f"{m['round']:>5}  {m['success_rate']:7.2f}  {m['action_error']:12.4f}  {m['coverage']:8.3f}  "
             f"{m['mean_width']:.4f}  {m['queries_robot']:7d}  {m['queries_human']:7d}"
         )
-    print(f"\noutputs in {out}/: metrics.json, report.md, report.png, dataset/ (LeRobotDataset), checkpoints/")
+    print(
+        f"\noutputs in {out}/: metrics.json, report.md, report.png, dataset/ (LeRobotDataset), checkpoints/"
+    )
     if cfg.viz == "save":
         print(f"rerun recording: {out}/run.rrd (open with `rerun {out}/run.rrd`)")
 

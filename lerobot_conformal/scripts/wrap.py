@@ -11,7 +11,6 @@ model.safetensors, processors) usable with --policy.path in lerobot-train, lerob
 lerobot-rollout. The work is done by lerobot_conformal.policies.conformal.wrapping.
 """
 
-
 import logging
 
 import draccus
@@ -33,7 +32,10 @@ def main(cfg: WrapConfig) -> None:
     norm_names = [g.name for g in policy.intervals.norm_groups]
     np.set_printoptions(precision=4, suppress=True)
     for h in range(q0["signed"].shape[0]):
-        parts = [f"{n}: hi {q0['signed'][h, j, 0]:.4f} lo {q0['signed'][h, j, 1]:.4f}" for j, n in enumerate(signed_names)]
+        parts = [
+            f"{n}: hi {q0['signed'][h, j, 0]:.4f} lo {q0['signed'][h, j, 1]:.4f}"
+            for j, n in enumerate(signed_names)
+        ]
         parts += [f"{n}: radius {q0['norm'][h, j]:.4f}" for j, n in enumerate(norm_names)]
         print(f"  h={h}: " + "; ".join(parts))
 

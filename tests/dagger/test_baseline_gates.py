@@ -11,11 +11,21 @@ import pytest
 import torch
 
 from lerobot_conformal.dagger.baselines import (
-    EnsembleGateConfig, LazyGateConfig, SafeGateConfig, ThriftyGateConfig, _transitions_of,
+    EnsembleGateConfig,
+    LazyGateConfig,
+    SafeGateConfig,
+    ThriftyGateConfig,
+    _transitions_of,
 )  # fmt: skip
 from lerobot_conformal.dagger.config import DaggerConfig
 from lerobot_conformal.dagger.gate_models import MLPHead, train_classifier, train_q_networks
-from lerobot_conformal.dagger.gates import ConformalGateConfig, GateConfig, RandomGateConfig, StepContext, gate_names
+from lerobot_conformal.dagger.gates import (
+    ConformalGateConfig,
+    GateConfig,
+    RandomGateConfig,
+    StepContext,
+    gate_names,
+)
 
 ALL_GATES = ["always", "conformal", "ensemble", "human", "lazy", "never", "random", "safe", "thrifty"]
 
@@ -97,8 +107,12 @@ def test_lazy_switches_like_safe_but_hands_back_on_the_measured_discrepancy():
     gate.classifier, gate.tau_safe = trained_classifier(), 0.4
     assert gate.query_probability(step(features=(0.8, 0.0))) == 1.0
     # a safe-looking state is not enough: the label must be close to the robot's prediction
-    assert not gate.hand_back(step(features=(-0.8, 0.0), prediction=(0.0, 0.0)), np.array([0.4, 0.0]))  # 0.16 > 0.1
-    assert gate.hand_back(step(features=(0.8, 0.0), prediction=(0.0, 0.0)), np.array([0.3, 0.0]))  # 0.09 < 0.1
+    assert not gate.hand_back(
+        step(features=(-0.8, 0.0), prediction=(0.0, 0.0)), np.array([0.4, 0.0])
+    )  # 0.16 > 0.1
+    assert gate.hand_back(
+        step(features=(0.8, 0.0), prediction=(0.0, 0.0)), np.array([0.3, 0.0])
+    )  # 0.09 < 0.1
 
 
 def test_ensemble_asks_on_doubt_across_its_members():
@@ -152,7 +166,9 @@ def test_classifier_and_q_training_change_the_weights_and_learn():
     head = MLPHead(2)
     before = [p.detach().clone() for p in head.parameters()]
     trained = trained_classifier()
-    assert trained.predict(np.array([[-0.8, 0.0]]))[0] > 0.8 and trained.predict(np.array([[0.8, 0.0]]))[0] < 0.2
+    assert (
+        trained.predict(np.array([[-0.8, 0.0]]))[0] > 0.8 and trained.predict(np.array([[0.8, 0.0]]))[0] < 0.2
+    )
     rng = np.random.default_rng(0)
     x = rng.uniform(-1, 1, size=(64, 2)).astype(np.float32)
     train_classifier(head, x, np.ones(64, dtype=np.float32), steps=20, seed=0)
@@ -165,7 +181,9 @@ def test_classifier_and_q_training_change_the_weights_and_learn():
     bad = _transitions_of(features[10:], actions[10:], actions[10:], episode[10:], success=False)
     from lerobot_conformal.dagger.gate_models import Transitions
 
-    data = Transitions(**{f: np.concatenate([getattr(ok, f), getattr(bad, f)]) for f in Transitions.__dataclass_fields__})
+    data = Transitions(
+        **{f: np.concatenate([getattr(ok, f), getattr(bad, f)]) for f in Transitions.__dataclass_fields__}
+    )
     q_nets = [MLPHead(2), MLPHead(2)]
     train_q_networks(q_nets, data, steps=1500, seed=0, gamma=0.9)
     q = [min(n.predict(np.array([[s, 0.0]]))[0] for n in q_nets) for s in (1.0, -1.0)]
@@ -193,7 +211,12 @@ def test_a_switch_the_robot_asked_for_lasts_until_hand_back_capped_at_max_segmen
     world = get_world(cfg.world)
     env = world.make_env(False)
     try:
-        result = run_episode(EpisodeContext(policy, pre, post, world, env, world.make_expert("left"), AskOnceNeverHandBack(gate_cfg), cfg), 0)
+        result = run_episode(
+            EpisodeContext(
+                policy, pre, post, world, env, world.make_expert("left"), AskOnceNeverHandBack(gate_cfg), cfg
+            ),
+            0,
+        )
     finally:
         env.close()
     sources = np.array(result.sources)
@@ -229,11 +252,22 @@ def test_every_gate_runs_end_to_end_with_the_same_columns(name, tmp_path):
     if name == "always":
         assert labels == steps
     dataset = LeRobotDataset(cfg.dataset.repo_id, root=cfg.output_dir / "dataset")
-    for column in ("intervention", "policy_action", "interval_lo", "interval_hi", "query_source", "label_probability"):
+    for column in (
+        "intervention",
+        "policy_action",
+        "interval_lo",
+        "interval_hi",
+        "query_source",
+        "label_probability",
+    ):
         assert column in dataset.features
     if name in ("safe", "lazy", "ensemble", "thrifty"):
         models = sorted(p.name for p in (cfg.output_dir / "gate").glob("models_round_*"))
-        assert models == ["models_round_00", "models_round_01", "models_round_02"]  # prepared, then refit after each round
+        assert models == [
+            "models_round_00",
+            "models_round_01",
+            "models_round_02",
+        ]  # prepared, then refit after each round
 
 
 def test_a_gate_with_trained_models_resumes_where_it_stopped(tmp_path, monkeypatch):
@@ -261,7 +295,11 @@ def test_a_gate_with_trained_models_resumes_where_it_stopped(tmp_path, monkeypat
     restored.load(cfg.output_dir / "gate")
     assert restored.beta_h == saved["beta_h"] and len(restored.transitions["features"]) > 0
     assert restored.member_dirs == saved["member_dirs"]
-    report = loop.run_dagger(small_config(tmp_path / "run", gate=gate, eval_episodes=0, resume=True), progress=False)
+    report = loop.run_dagger(
+        small_config(tmp_path / "run", gate=gate, eval_episodes=0, resume=True), progress=False
+    )
     assert report["complete"]
-    episodes = [json.loads(line)["episode"] for line in (cfg.output_dir / "episodes.jsonl").read_text().splitlines()]
+    episodes = [
+        json.loads(line)["episode"] for line in (cfg.output_dir / "episodes.jsonl").read_text().splitlines()
+    ]
     assert episodes == [0, 1, 2, 3]

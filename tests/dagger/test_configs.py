@@ -26,12 +26,27 @@ def test_config_parses(path):
 
 def test_reach_act_config_is_the_embedded_default():
     written, embedded = parse(CONFIG_DIR / "reach_act.yaml"), DaggerConfig()
-    for field in ("world", "rounds", "episodes_per_round", "finetune_steps", "finetune_recency", "recalibration_every", "eval_episodes"):
+    for field in (
+        "world",
+        "rounds",
+        "episodes_per_round",
+        "finetune_steps",
+        "finetune_recency",
+        "recalibration_every",
+        "eval_episodes",
+    ):
         assert getattr(written, field) == getattr(embedded, field)
     assert (written.shift.kind, written.shift.before, written.shift.after, written.shift.at_episode) == (
         embedded.shift.kind, embedded.shift.before, embedded.shift.after, embedded.shift.at_episode)  # fmt: skip
-    assert (written.gate.p_h, written.gate.tau_scale, written.conformal.lr) == (embedded.gate.p_h, embedded.gate.tau_scale, embedded.conformal.lr)
-    assert written.policy.train_steps == embedded.policy.train_steps and written.policy.demos == embedded.policy.demos
+    assert (written.gate.p_h, written.gate.tau_scale, written.conformal.lr) == (
+        embedded.gate.p_h,
+        embedded.gate.tau_scale,
+        embedded.conformal.lr,
+    )
+    assert (
+        written.policy.train_steps == embedded.policy.train_steps
+        and written.policy.demos == embedded.policy.demos
+    )
     assert written.policy.demo_noise == embedded.policy.demo_noise
 
 

@@ -23,7 +23,11 @@ def rollout(world, env, expert, seed):
     obs, _ = world.reset(env, seed)
     positions, info = [], {}
     for _ in range(world.max_steps):
-        positions.append(np.asarray(world.expert_observation(env, obs)["agent_pos"])[-3:] if world.name == "panda_pick" else obs["agent_pos"][:3].copy())
+        positions.append(
+            np.asarray(world.expert_observation(env, obs)["agent_pos"])[-3:]
+            if world.name == "panda_pick"
+            else obs["agent_pos"][:3].copy()
+        )
         obs, _, terminated, truncated, info = env.step(expert.act(world.expert_observation(env, obs)))
         if terminated or truncated:
             break
@@ -59,7 +63,8 @@ def test_seeded_resets_are_identical(world_name):
 
 @pytest.mark.parametrize(
     "world_name, strategy",
-    [("conformal_reach", s) for s in ("left", "right", "over")] + [("panda_pick", s) for s in ("top", "side", "high")],
+    [("conformal_reach", s) for s in ("left", "right", "over")]
+    + [("panda_pick", s) for s in ("top", "side", "high")],
 )
 def test_every_expert_strategy_solves_the_task(world_name, strategy):
     world = get_world(world_name)
@@ -109,7 +114,10 @@ def test_shift_schedules_give_the_intended_strategy():
     assert draws[:10] == ["left"] * 10 and draws[29:] == ["right"] * 171
     middle = draws[10:29]
     assert 0 < middle.count("right") < len(middle)
-    assert draws == [ShiftSchedule("gradual", "left", "right", at_episode=10, duration=20, seed=1).strategy(e) for e in range(200)]
+    assert draws == [
+        ShiftSchedule("gradual", "left", "right", at_episode=10, duration=20, seed=1).strategy(e)
+        for e in range(200)
+    ]
     env_shift = ShiftSchedule("environment", "left", at_episode=2, layout_offset=[0.0, 0.1])
     assert env_shift.strategy(5) == "left" and env_shift.layout_offset_for(1) == (0.0, 0.0)
     assert env_shift.layout_offset_for(2) == (0.0, 0.1)
@@ -171,7 +179,10 @@ def test_tiny_act_trained_on_reach_demos_succeeds_sometimes_under_lerobot_eval(t
 
     from lerobot_conformal.training import train_policy
 
-    record_demos(DemosConfig(episodes=50, dataset=DatasetTarget(repo_id="test/reach50", root=str(tmp_path / "demos"))), progress=False)
+    record_demos(
+        DemosConfig(episodes=50, dataset=DatasetTarget(repo_id="test/reach50", root=str(tmp_path / "demos"))),
+        progress=False,
+    )
     checkpoint = train_policy(
         dataset_repo_id="test/reach50", dataset_root=tmp_path / "demos", output_dir=tmp_path / "train", steps=400,
         policy=tiny_act_config(dim_model=64, dim_feedforward=128, chunk_size=10, n_action_steps=10), batch_size=32,

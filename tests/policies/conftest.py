@@ -6,7 +6,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
@@ -20,7 +19,9 @@ def _observations(seed: int, steps: int):
     for _ in range(steps):
         yield {
             "observation.state": torch.tensor(rng.normal(size=(1, 4)), dtype=torch.float32),
-            "observation.environment_state": torch.tensor(rng.uniform(-1, 1, size=(1, 3)), dtype=torch.float32),
+            "observation.environment_state": torch.tensor(
+                rng.uniform(-1, 1, size=(1, 3)), dtype=torch.float32
+            ),
         }
 
 

@@ -11,17 +11,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from lerobot.configs import PreTrainedConfig
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.policies.factory import make_pre_post_processors
 from safetensors.torch import load_file
 
 import lerobot_policy_conformal  # noqa: F401  (registers the conformal type)
-from lerobot.configs import PreTrainedConfig
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from lerobot.policies.factory import get_policy_class, make_pre_post_processors
-
 from lerobot_conformal.intervals import ScoreGroup, conformal_quantile
 from lerobot_conformal.policies.conformal import ConformalConfig, ConformalSettings
 from lerobot_conformal.policies.conformal.modeling_conformal import ConformalPolicy
-from lerobot_conformal.policies.conformal.wrapping import CalibrationSource, PolicyPath, WrapConfig, wrap_checkpoint
+from lerobot_conformal.policies.conformal.wrapping import (
+    CalibrationSource,
+    PolicyPath,
+    WrapConfig,
+    wrap_checkpoint,
+)
 
 GROUPS = [ScoreGroup("position", [0, 1, 2], "norm"), ScoreGroup("gripper", [3], "signed")]
 
@@ -66,7 +70,9 @@ def test_interval_contains_prediction_widens_and_narrows(tiny_act_checkpoint, ob
     assert np.all(widths[1] < widths[0])  # labels equal to the prediction narrowed them
 
 
-def test_label_updates_each_horizon_from_the_prediction_made_h_steps_earlier(tiny_act_checkpoint, observations, wrapped):
+def test_label_updates_each_horizon_from_the_prediction_made_h_steps_earlier(
+    tiny_act_checkpoint, observations, wrapped
+):
     alpha, lr = 0.2, 0.1
     settings = ConformalSettings(alpha=alpha, lr=lr, window=None)  # every dim a signed pair
     policy, pre, _ = wrapped(tiny_act_checkpoint, settings, n_action_steps=1)  # a new chunk each step
@@ -116,7 +122,9 @@ def test_diffusion_chunk_is_the_executed_slice(tiny_diffusion_checkpoint, observ
     np.testing.assert_allclose(first_chunk, np.stack(executed[:4]), atol=1e-5)
 
 
-def test_save_load_round_trip_keeps_actions_intervals_and_iqt_state(tiny_act_checkpoint, tmp_path, observations, wrapped):
+def test_save_load_round_trip_keeps_actions_intervals_and_iqt_state(
+    tiny_act_checkpoint, tmp_path, observations, wrapped
+):
     policy, pre, post = wrapped(tiny_act_checkpoint, ConformalSettings(score_groups=GROUPS), n_action_steps=1)
     policy.reset()
     for obs in observations(7, 20):
@@ -171,13 +179,17 @@ def test_unknown_base_type_names_the_known_ones(tiny_act_checkpoint, tmp_path, w
         ConformalConfig()
 
 
-def test_wrap_with_calibration_sets_q0_to_held_out_residual_quantiles(tiny_act_checkpoint, synthetic_dataset, tmp_path, load_bare):
+def test_wrap_with_calibration_sets_q0_to_held_out_residual_quantiles(
+    tiny_act_checkpoint, synthetic_dataset, tmp_path, load_bare
+):
     held_out = [6, 7]
     cfg = WrapConfig(
         policy=PolicyPath(str(tiny_act_checkpoint)),
         output_dir=tmp_path / "conformal",
         conformal=ConformalSettings(alpha=0.2, score_groups=GROUPS),
-        calibration=CalibrationSource(repo_id=synthetic_dataset["repo_id"], root=str(synthetic_dataset["root"]), episodes=held_out),
+        calibration=CalibrationSource(
+            repo_id=synthetic_dataset["repo_id"], root=str(synthetic_dataset["root"]), episodes=held_out
+        ),
     )
     out, _, _ = wrap_checkpoint(cfg)
     saved = ConformalPolicy.from_pretrained(out)
@@ -197,7 +209,10 @@ def test_wrap_with_calibration_sets_q0_to_held_out_residual_quantiles(tiny_act_c
         states = np.asarray(frames["observation.state"])[rows]
         goals = np.asarray(frames["observation.environment_state"])[rows]
         for i in range(len(rows)):
-            obs = {"observation.state": torch.tensor(states[i : i + 1]), "observation.environment_state": torch.tensor(goals[i : i + 1])}
+            obs = {
+                "observation.state": torch.tensor(states[i : i + 1]),
+                "observation.environment_state": torch.tensor(goals[i : i + 1]),
+            }
             with torch.no_grad():
                 chunk = post(bare.predict_action_chunk(pre(obs)))[0].double().numpy()
             for h in range(H):
@@ -214,13 +229,17 @@ def test_wrap_with_calibration_sets_q0_to_held_out_residual_quantiles(tiny_act_c
 
 def run_python(code: str, cwd: Path) -> str:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
-    result = subprocess.run([sys.executable, "-c", code], cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+    result = subprocess.run(
+        [sys.executable, "-c", code], cwd=cwd, env=env, capture_output=True, text=True, timeout=600
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     return result.stdout
 
 
 def test_lerobot_discovers_the_plugin_in_a_fresh_process(tiny_act_checkpoint, synthetic_dataset, tmp_path):
-    out, _, _ = wrap_checkpoint(WrapConfig(policy=PolicyPath(str(tiny_act_checkpoint)), output_dir=tmp_path / "c"))
+    out, _, _ = wrap_checkpoint(
+        WrapConfig(policy=PolicyPath(str(tiny_act_checkpoint)), output_dir=tmp_path / "c")
+    )
     code = f"""
 from lerobot.utils.import_utils import register_third_party_plugins
 register_third_party_plugins()
@@ -230,14 +249,16 @@ from lerobot.policies.factory import get_policy_class, make_policy
 cls = get_policy_class("conformal")
 cfg = PreTrainedConfig.from_pretrained({str(out)!r})
 cfg.pretrained_path = {str(out)!r}
-meta = LeRobotDatasetMetadata({synthetic_dataset['repo_id']!r}, root={str(synthetic_dataset['root'])!r})
+meta = LeRobotDatasetMetadata({synthetic_dataset["repo_id"]!r}, root={str(synthetic_dataset["root"])!r})
 policy = make_policy(cfg, ds_meta=meta)
 print(cls.__name__, type(policy).__name__, policy.config.base_type)
 """
     assert run_python(code, tmp_path).split()[-3:] == ["ConformalPolicy", "ConformalPolicy", "act"]
 
 
-def test_lerobot_train_fine_tunes_inside_the_wrapper(tiny_act_checkpoint, synthetic_dataset, tmp_path, observations, wrapped):
+def test_lerobot_train_fine_tunes_inside_the_wrapper(
+    tiny_act_checkpoint, synthetic_dataset, tmp_path, observations, wrapped
+):
     policy, pre, post = wrapped(tiny_act_checkpoint)
     policy.reset()
     for obs in observations(4, 12):
@@ -267,8 +288,12 @@ def test_lerobot_train_fine_tunes_inside_the_wrapper(tiny_act_checkpoint, synthe
     np.testing.assert_array_equal(reloaded.intervals.signed.q, policy.intervals.signed.q)
 
 
-@pytest.mark.parametrize("kind, spread, overrides", [("diffusion", "samples", {}), ("act", "overlap", {"n_action_steps": 1})])
-def test_normalised_scores_give_state_dependent_intervals(kind, spread, overrides, request, load_bare, observations, wrapped):
+@pytest.mark.parametrize(
+    "kind, spread, overrides", [("diffusion", "samples", {}), ("act", "overlap", {"n_action_steps": 1})]
+)
+def test_normalised_scores_give_state_dependent_intervals(
+    kind, spread, overrides, request, load_bare, observations, wrapped
+):
     checkpoint = request.getfixturevalue(f"tiny_{kind}_checkpoint")
     settings = ConformalSettings(spread=spread, spread_samples=4, q0=0.5, window=None)
     policy, pre, _ = wrapped(checkpoint, settings, **overrides)

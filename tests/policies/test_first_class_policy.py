@@ -25,11 +25,14 @@ TINY_BASES = {
 @pytest.fixture(scope="module")
 def reach_demos(tmp_path_factory):
     """A few conformal_reach expert demos (state only), as lerobot-conformal-demos writes them."""
-    from lerobot_conformal.recording import DatasetTarget
     from lerobot_conformal.envs.demos import DemosConfig, record_demos
+    from lerobot_conformal.recording import DatasetTarget
 
     root = tmp_path_factory.mktemp("reach") / "demos"
-    record_demos(DemosConfig(world="conformal_reach", episodes=4, dataset=DatasetTarget("test/reach", str(root))), progress=False)
+    record_demos(
+        DemosConfig(world="conformal_reach", episodes=4, dataset=DatasetTarget("test/reach", str(root))),
+        progress=False,
+    )
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     return LeRobotDataset("test/reach", root=root)
@@ -38,7 +41,9 @@ def reach_demos(tmp_path_factory):
 def from_scratch(base_type, dataset, **wrapper):
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
-    cfg = ConformalConfig(base_type=base_type, base_config=dict(TINY_BASES[base_type]), device="cpu", **wrapper)
+    cfg = ConformalConfig(
+        base_type=base_type, base_config=dict(TINY_BASES[base_type]), device="cpu", **wrapper
+    )
     policy = make_policy(cfg, ds_meta=dataset.meta)
     pre, post = make_pre_post_processors(cfg, dataset_stats=dataset.meta.stats)
     return cfg, policy, pre, post
@@ -49,7 +54,9 @@ def training_batch(cfg, dataset_root, size=4):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
     meta = LeRobotDatasetMetadata("test/reach", root=dataset_root)
-    dataset = LeRobotDataset("test/reach", root=dataset_root, delta_timestamps=resolve_delta_timestamps(cfg, meta))
+    dataset = LeRobotDataset(
+        "test/reach", root=dataset_root, delta_timestamps=resolve_delta_timestamps(cfg, meta)
+    )
     return next(iter(torch.utils.data.DataLoader(dataset, batch_size=size, shuffle=False)))
 
 
@@ -74,7 +81,9 @@ def test_from_scratch_policy_trains_acts_and_steps_the_world(base_type, reach_de
         policy.reset()
         for _ in range(3):
             with torch.no_grad():
-                action = post(policy.select_action(pre(policy_batch(observation_frame(world, env, obs, False)))))
+                action = post(
+                    policy.select_action(pre(policy_batch(observation_frame(world, env, obs, False))))
+                )
             assert action.shape == (1, 4) and torch.isfinite(action).all()
             obs, *_ = env.step(action[0].numpy())
         lo, hi = policy.last_interval
@@ -121,14 +130,25 @@ def test_device_and_normalization_set_after_construction_reach_the_base(reach_de
     cfg.base_config = {**TINY_BASES["act"], "dim_model": 48}
     assert cfg.base.dim_model == 48 and cfg.base.chunk_size == TINY_BASES["act"]["chunk_size"]
     # n_obs_steps set on the wrapper reaches a Diffusion base (and its delta indices)
-    diffusion = ConformalConfig(base_type="diffusion", base_config=dict(TINY_BASES["diffusion"]), n_obs_steps=3, device="cpu")
+    diffusion = ConformalConfig(
+        base_type="diffusion", base_config=dict(TINY_BASES["diffusion"]), n_obs_steps=3, device="cpu"
+    )
     assert diffusion.base.n_obs_steps == 3 and len(diffusion.observation_delta_indices) == 3
-    assert ConformalConfig(base_type="diffusion", base_config=dict(TINY_BASES["diffusion"]), device="cpu").n_obs_steps == 2
+    assert (
+        ConformalConfig(
+            base_type="diffusion", base_config=dict(TINY_BASES["diffusion"]), device="cpu"
+        ).n_obs_steps
+        == 2
+    )
     # defaults are ACT's own
     from lerobot.policies.act.configuration_act import ACTConfig
 
     default = ConformalConfig(base_type="act").base
-    assert (default.chunk_size, default.dim_model, default.optimizer_lr) == (ACTConfig().chunk_size, ACTConfig().dim_model, ACTConfig().optimizer_lr)
+    assert (default.chunk_size, default.dim_model, default.optimizer_lr) == (
+        ACTConfig().chunk_size,
+        ACTConfig().dim_model,
+        ACTConfig().optimizer_lr,
+    )
     assert ConformalConfig(base_type="act").get_optimizer_preset() == ACTConfig().get_optimizer_preset()
 
 
@@ -144,7 +164,12 @@ def test_multi_key_image_features_reach_the_base(reach_demos):
         "observation.images.front": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
         "observation.images.wrist": PolicyFeature(FeatureType.VISUAL, (3, 32, 32)),
     }
-    cfg = make_policy_config("conformal", base_type="act", base_config={**TINY_BASES["act"], "pretrained_backbone_weights": None}, device="cpu")
+    cfg = make_policy_config(
+        "conformal",
+        base_type="act",
+        base_config={**TINY_BASES["act"], "pretrained_backbone_weights": None},
+        device="cpu",
+    )
     cfg.input_features = features
     cfg.output_features = {"action": PolicyFeature(FeatureType.ACTION, (4,))}
     policy = ConformalPolicy(cfg)
@@ -164,13 +189,17 @@ def test_save_and_load_give_identical_actions(reach_demos, tmp_path):
     frame = reach_demos[3]
     batch = pre({k: frame[k][None] for k in ("observation.state", "observation.environment_state")})
     with torch.no_grad():
-        torch.testing.assert_close(policy.predict_action_chunk(dict(batch)), loaded.predict_action_chunk(dict(batch)))
+        torch.testing.assert_close(
+            policy.predict_action_chunk(dict(batch)), loaded.predict_action_chunk(dict(batch))
+        )
     state = policy.state_dict()
     again = ConformalPolicy(loaded.config)
     again.load_state_dict(state)
     again.eval()
     with torch.no_grad():
-        torch.testing.assert_close(policy.predict_action_chunk(dict(batch)), again.predict_action_chunk(dict(batch)))
+        torch.testing.assert_close(
+            policy.predict_action_chunk(dict(batch)), again.predict_action_chunk(dict(batch))
+        )
 
 
 def test_the_constructor_annotation_is_the_real_config_class():
@@ -202,11 +231,18 @@ def test_lerobot_train_trains_a_conformal_policy_from_scratch(base_type, reach_d
     from lerobot_conformal.policies.conformal.modeling_conformal import ConformalPolicy
 
     policy = ConformalPolicy.from_pretrained(checkpoint)
-    assert policy.config.base_type == base_type and policy.config.base.input_features == policy.config.input_features
+    assert (
+        policy.config.base_type == base_type
+        and policy.config.base.input_features == policy.config.input_features
+    )
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
     frame = reach_demos[0]
     with torch.no_grad():
-        action = post(policy.select_action(pre({k: frame[k][None] for k in ("observation.state", "observation.environment_state")})))
+        action = post(
+            policy.select_action(
+                pre({k: frame[k][None] for k in ("observation.state", "observation.environment_state")})
+            )
+        )
     assert action.shape == (1, 4) and torch.isfinite(action).all()
 
 

@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-
 from conftest import tiny_act_config
+
 from lerobot_conformal.intervals import ChunkIntervals, ScoreGroup
 from lerobot_conformal.policies.conformal import ConformalConfig, ConformalSettings
 
@@ -26,7 +26,10 @@ def test_a_label_whose_residual_overflows_is_refused_and_changes_nothing(groups)
         intervals.observe(2, np.array([1e308, 0.0, 0.0]), 0.5)  # finite label, infinite residual
     after = intervals.state_dict()
     assert all(np.array_equal(before[k], after[k]) for k in before)  # q, counters, windows
-    assert all(np.array_equal(a, b) for a, b in zip(history, (intervals._history_pred, intervals._history_step, intervals._history_rows)))
+    assert all(
+        np.array_equal(a, b)
+        for a, b in zip(history, (intervals._history_pred, intervals._history_step, intervals._history_rows))
+    )
 
 
 def test_a_finite_label_whose_update_would_overflow_q_is_refused():
@@ -55,7 +58,9 @@ def test_act_temporal_ensembling_is_refused():
         ConformalConfig.from_base(base)
 
 
-def test_covered_agrees_with_contains_when_a_quantile_is_below_zero(tiny_act_checkpoint, observations, wrapped):
+def test_covered_agrees_with_contains_when_a_quantile_is_below_zero(
+    tiny_act_checkpoint, observations, wrapped
+):
     """q < 0 clamps the interval at the prediction; a label exactly there is inside it."""
     policy, pre, _ = wrapped(tiny_act_checkpoint, ConformalSettings(score_groups=[ScoreGroup("position", [0, 1, 2], "norm"),
                                                                                   ScoreGroup("gripper", [3], "signed")]))  # fmt: skip
@@ -72,7 +77,9 @@ def test_covered_agrees_with_contains_when_a_quantile_is_below_zero(tiny_act_che
     assert policy.observe(outside, 1.0)["covered"] is False
 
 
-def test_normalised_scores_work_in_predict_action_chunk_outside_select_action(tiny_diffusion_checkpoint, load_bare, observations, wrapped):
+def test_normalised_scores_work_in_predict_action_chunk_outside_select_action(
+    tiny_diffusion_checkpoint, load_bare, observations, wrapped
+):
     """lerobot's offline mode (a batch of stacked observations, empty queues): the sample
     spread is drawn from the batch, and the chunk is still exactly the base's."""
     settings = ConformalSettings(spread="samples", spread_samples=4, q0=0.5, window=None)
@@ -116,11 +123,19 @@ def test_with_normalised_scores_contains_tests_the_trackers_own_region():
 
 
 def test_tau_scale_with_normalised_scores_is_refused(tmp_path):
-    from lerobot_conformal.dagger.config import DaggerConfig, DeploymentConformal, GateConfig
+    from lerobot_conformal.dagger.config import DaggerConfig, DeploymentConformal
+    from lerobot_conformal.dagger.gates import ConformalGateConfig
 
     with pytest.raises(ValueError, match="tau_scale.*spread"):
-        DaggerConfig(conformal=DeploymentConformal(spread="overlap"), recalibration_every=0, output_dir=tmp_path)
-    DaggerConfig(conformal=DeploymentConformal(spread="overlap"), recalibration_every=0, gate=GateConfig(tau_scale=None), output_dir=tmp_path)
+        DaggerConfig(
+            conformal=DeploymentConformal(spread="overlap"), recalibration_every=0, output_dir=tmp_path
+        )
+    DaggerConfig(
+        conformal=DeploymentConformal(spread="overlap"),
+        recalibration_every=0,
+        gate=ConformalGateConfig(tau_scale=None),
+        output_dir=tmp_path,
+    )
 
 
 def test_every_horizon_is_calibrated_as_issued_under_a_drifting_expert():

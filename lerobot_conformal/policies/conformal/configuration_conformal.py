@@ -14,7 +14,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import draccus
-
 from lerobot.configs import PreTrainedConfig
 from lerobot.configs.types import NormalizationMode
 from lerobot.optim import LRSchedulerConfig, OptimizerConfig
@@ -121,7 +120,9 @@ class ConformalConfig(PreTrainedConfig):
                 "--policy.path=<ACT or Diffusion checkpoint>` or ConformalConfig.from_base(...)"
             )
         decoded = self._decode_base()  # validates base_type and base_config
-        object.__setattr__(self, "_base_cache", (json.dumps(self.base_config, sort_keys=True, default=str), decoded))
+        object.__setattr__(
+            self, "_base_cache", (json.dumps(self.base_config, sort_keys=True, default=str), decoded)
+        )
         if self.n_obs_steps == 1:  # lerobot's default: the base's own setting wins
             self.n_obs_steps = decoded.n_obs_steps
         base = self.base
@@ -159,7 +160,9 @@ class ConformalConfig(PreTrainedConfig):
             )
 
     @classmethod
-    def from_base(cls, base: PreTrainedConfig, base_path: str | None = None, **kwargs: Any) -> ConformalConfig:
+    def from_base(
+        cls, base: PreTrainedConfig, base_path: str | None = None, **kwargs: Any
+    ) -> ConformalConfig:
         """Wrap an existing base policy config."""
         return cls(
             base_type=base.type,
@@ -208,7 +211,9 @@ class ConformalConfig(PreTrainedConfig):
             extra = BASE_EXTRAS.get(self.base_type)
             hint = f" (install it with `pip install 'lerobot[{extra}]'`)" if extra else ""
             choices = sorted(set(known) - {"conformal"})
-            raise ValueError(f"base policy type {self.base_type!r} is not available{hint}; known types: {choices}")
+            raise ValueError(
+                f"base policy type {self.base_type!r} is not available{hint}; known types: {choices}"
+            )
         if self.base_type == "conformal":
             raise ValueError("a conformal policy cannot wrap another conformal policy")
         config_cls = PreTrainedConfig.get_choice_class(self.base_type)

@@ -21,17 +21,20 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch import Tensor, nn
-
 from lerobot.configs import PreTrainedConfig
 from lerobot.configs.types import FeatureType
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.processor import TransitionKey, UnnormalizerProcessorStep, create_transition
 from lerobot.utils.constants import ACTION, OBS_IMAGES
+from torch import Tensor, nn
 
 from lerobot_conformal.intervals import ChunkInterval, ChunkIntervals
-from lerobot_conformal.policies.conformal.configuration_conformal import BASE_EXTRAS, ConformalConfig, ConformalSettings
+from lerobot_conformal.policies.conformal.configuration_conformal import (
+    BASE_EXTRAS,
+    ConformalConfig,
+    ConformalSettings,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -57,7 +60,12 @@ def action_stats_of(postprocessor) -> dict[str, dict[str, np.ndarray]] | None:
     """The action statistics of a postprocessor's unnormalizer step, as {"action": {...}}."""
     for step in getattr(postprocessor, "steps", []):
         if isinstance(step, UnnormalizerProcessorStep) and step.stats and ACTION in step.stats:
-            return {ACTION: {k: np.asarray(v.cpu() if isinstance(v, Tensor) else v) for k, v in step.stats[ACTION].items()}}
+            return {
+                ACTION: {
+                    k: np.asarray(v.cpu() if isinstance(v, Tensor) else v)
+                    for k, v in step.stats[ACTION].items()
+                }
+            }
     return None
 
 
@@ -112,7 +120,9 @@ class ConformalPolicy(PreTrainedPolicy):
         # Action statistics for real units (NaN until set; IDENTITY normalization needs none).
         self.action_stats = nn.Module()
         for key in ACTION_STAT_KEYS:
-            self.action_stats.register_buffer(key, torch.full((self.action_dim,), float("nan"), dtype=torch.float64))
+            self.action_stats.register_buffer(
+                key, torch.full((self.action_dim,), float("nan"), dtype=torch.float64)
+            )
         if dataset_stats is not None:
             self.set_action_stats(dataset_stats)
         self._check_spread()
@@ -215,7 +225,9 @@ class ConformalPolicy(PreTrainedPolicy):
     def _check_spread(self) -> None:
         spread, base = self.config.conformal.spread, self.config.base
         if spread == "samples" and self.config.base_type != "diffusion":
-            raise ValueError("conformal.spread=samples needs a Diffusion base (a stochastic policy to sample)")
+            raise ValueError(
+                "conformal.spread=samples needs a Diffusion base (a stochastic policy to sample)"
+            )
         if spread == "overlap" and not getattr(base, "n_action_steps", 1) < self.config.chunk_length:
             raise ValueError("conformal.spread=overlap needs overlapping chunks: n_action_steps < chunk_size")
 
@@ -239,7 +251,9 @@ class ConformalPolicy(PreTrainedPolicy):
         tiled = {k: v.repeat_interleave(n, dim=0) for k, v in history.items()}
         base = self.config.base
         generator = torch.Generator().manual_seed(int(self._run.recording_step or 0))
-        noise = torch.randn((n, base.horizon, self.action_dim), generator=generator).to(next(iter(tiled.values())).device)
+        noise = torch.randn((n, base.horizon, self.action_dim), generator=generator).to(
+            next(iter(tiled.values())).device
+        )
         # The sampler's denoising steps draw from torch's global RNG: restore it afterwards,
         # so the base's own next samples (and so its actions) are exactly as without us.
         rng_state = torch.get_rng_state()
@@ -285,7 +299,9 @@ class ConformalPolicy(PreTrainedPolicy):
             if key in stats:
                 value = torch.as_tensor(np.asarray(stats[key], dtype=np.float64)).reshape(-1)
                 if value.shape != (self.action_dim,):
-                    raise ValueError(f"action stat {key!r} has shape {tuple(value.shape)}, expected ({self.action_dim},)")
+                    raise ValueError(
+                        f"action stat {key!r} has shape {tuple(value.shape)}, expected ({self.action_dim},)"
+                    )
                 getattr(self.action_stats, key).copy_(value)
         self._unnormalizer = None
 
@@ -296,9 +312,9 @@ class ConformalPolicy(PreTrainedPolicy):
                 for key in ACTION_STAT_KEYS
                 if torch.isfinite(getattr(self.action_stats, key)).all()
             }
-            mode = self.config.normalization_mapping.get(FeatureType.ACTION.value) or self.config.normalization_mapping.get(
-                FeatureType.ACTION
-            )
+            mode = self.config.normalization_mapping.get(
+                FeatureType.ACTION.value
+            ) or self.config.normalization_mapping.get(FeatureType.ACTION)
             if mode is not None and str(getattr(mode, "value", mode)) != "IDENTITY" and not stats:
                 raise ValueError(
                     "the conformal policy has no action statistics to express intervals in real units: "
@@ -334,7 +350,9 @@ class ConformalPolicy(PreTrainedPolicy):
             offset = self._offset
             rows = self._run.chunk[batch_index, offset:]
             if rows.shape[0] == 0:
-                raise ValueError("the current chunk has no tracked row for this step (beyond conformal.horizon)")
+                raise ValueError(
+                    "the current chunk has no tracked row for this step (beyond conformal.horizon)"
+                )
             sigma = self._run.sigma[offset:] if self._run.sigma is not None else None
             self._run.cache[key] = self.intervals.interval(rows, sigma=sigma, offset=offset)
         return self._run.cache[key]
@@ -342,7 +360,11 @@ class ConformalPolicy(PreTrainedPolicy):
     @property
     def last_interval(self) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi), each (B, rows, D) in real units: the current chunk from the last step on."""
-        intervals = [self.current_interval(b) for b in range(self._run.chunk.shape[0])] if self._run.chunk is not None else []
+        intervals = (
+            [self.current_interval(b) for b in range(self._run.chunk.shape[0])]
+            if self._run.chunk is not None
+            else []
+        )
         if not intervals:
             raise ValueError("no prediction yet: call select_action or predict_action_chunk first")
         return np.stack([i.lo for i in intervals]), np.stack([i.hi for i in intervals])
@@ -356,7 +378,9 @@ class ConformalPolicy(PreTrainedPolicy):
             if self._run.sigma is not None:  # widths scale with sigma: read them off the interval
                 offset = self._offset
                 stop = offset + spec.horizon_steps
-                interval = self.intervals.interval(self._run.chunk[0, offset:stop], sigma=self._run.sigma[offset:stop], offset=offset)
+                interval = self.intervals.interval(
+                    self._run.chunk[0, offset:stop], sigma=self._run.sigma[offset:stop], offset=offset
+                )
                 self._run.cache["uncertainty"] = np.array([self.intervals.uncertainty(interval, spec)])
                 return self._run.cache["uncertainty"]
             # Without normalised scores the width does not depend on the prediction, so one
@@ -384,7 +408,9 @@ class ConformalPolicy(PreTrainedPolicy):
         if self._run.last_step is None or self._run.chunk is None:
             raise ValueError("observe() before any prediction: call select_action first")
         if self._run.chunk.shape[0] != 1:
-            raise ValueError(f"observe() takes one environment at a time; the last batch had {self._run.chunk.shape[0]}")
+            raise ValueError(
+                f"observe() takes one environment at a time; the last batch had {self._run.chunk.shape[0]}"
+            )
         if self._run.observed_step == self._run.last_step:
             raise ValueError(f"step {self._run.last_step} was already observed")
         label = None
@@ -411,7 +437,10 @@ class ConformalPolicy(PreTrainedPolicy):
             getattr(self.iqt_state, _buffer_name(key)).copy_(torch.from_numpy(np.array(value)))
 
     def _sync_trackers_from_buffers(self) -> None:
-        state = {key: getattr(self.iqt_state, _buffer_name(key)).cpu().numpy() for key in self.intervals.state_dict()}
+        state = {
+            key: getattr(self.iqt_state, _buffer_name(key)).cpu().numpy()
+            for key in self.intervals.state_dict()
+        }
         self.intervals.load_state_dict(state)
         self._unnormalizer = None
 
@@ -432,7 +461,9 @@ class ConformalPolicy(PreTrainedPolicy):
         return result
 
     @classmethod
-    def from_pretrained(cls, pretrained_name_or_path, *, config: ConformalConfig | None = None, **kwargs: Any):
+    def from_pretrained(
+        cls, pretrained_name_or_path, *, config: ConformalConfig | None = None, **kwargs: Any
+    ):
         policy = super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
         policy._sync_trackers_from_buffers()
         if kwargs.get("dataset_stats") is not None:
@@ -441,7 +472,9 @@ class ConformalPolicy(PreTrainedPolicy):
         return policy
 
     @classmethod
-    def from_base_checkpoint(cls, base_path, settings: ConformalSettings | None = None, device: str | None = None):
+    def from_base_checkpoint(
+        cls, base_path, settings: ConformalSettings | None = None, device: str | None = None
+    ):
         """Wrap a saved ACT/Diffusion/... checkpoint. Returns (policy, preprocessor,
         postprocessor): the base's processors, whose action statistics the policy also uses
         to express intervals in real units."""
@@ -453,11 +486,15 @@ class ConformalPolicy(PreTrainedPolicy):
         base = base_policy_class(base_config.type).from_pretrained(base_path, config=base_config)
         preprocessor, postprocessor = make_pre_post_processors(base_config, pretrained_path=str(base_path))
         stats = action_stats_of(postprocessor)
-        config = ConformalConfig.from_base(base_config, base_path=str(base_path), conformal=settings or ConformalSettings())
+        config = ConformalConfig.from_base(
+            base_config, base_path=str(base_path), conformal=settings or ConformalSettings()
+        )
         return cls.wrap(base, config, dataset_stats=stats), preprocessor, postprocessor
 
     @classmethod
-    def wrap(cls, base: PreTrainedPolicy, config: ConformalConfig, dataset_stats: dict | None = None) -> "ConformalPolicy":
+    def wrap(
+        cls, base: PreTrainedPolicy, config: ConformalConfig, dataset_stats: dict | None = None
+    ) -> "ConformalPolicy":
         """Wrap an already-built (e.g. trained) base policy instance, keeping its weights."""
         policy = cls(config, dataset_stats=dataset_stats)
         policy.base.load_state_dict(base.state_dict())

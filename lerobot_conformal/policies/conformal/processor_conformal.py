@@ -14,6 +14,8 @@ from lerobot.policies.factory import make_pre_post_processors
 from lerobot_conformal.policies.conformal.configuration_conformal import ConformalConfig
 
 
-def make_conformal_pre_post_processors(config: ConformalConfig, dataset_stats: dict[str, Any] | None = None, **kwargs: Any):
+def make_conformal_pre_post_processors(
+    config: ConformalConfig, dataset_stats: dict[str, Any] | None = None, **kwargs: Any
+):
     """The base policy's pre- and post-processors, built from its config and these stats."""
     return make_pre_post_processors(config.base, dataset_stats=dataset_stats, **kwargs)

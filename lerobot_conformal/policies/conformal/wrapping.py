@@ -53,13 +53,22 @@ def wrap_checkpoint(cfg: WrapConfig) -> tuple[Path, ConformalPolicy, dict | None
             f"--calibration.* with --conformal.spread={cfg.conformal.spread}: the warm start is computed on raw residuals, "
             "the trackers follow residual / sigma. Calibrate with --conformal.spread=none, or give --conformal.q0"
         )
-    policy, preprocessor, postprocessor = ConformalPolicy.from_base_checkpoint(cfg.policy.path, cfg.conformal, cfg.device)
+    policy, preprocessor, postprocessor = ConformalPolicy.from_base_checkpoint(
+        cfg.policy.path, cfg.conformal, cfg.device
+    )
     q0 = None
     if cfg.calibration.repo_id is not None:
         if cfg.calibration.episodes is None:
-            logging.warning("no --calibration.episodes: calibrating on every episode, which should be held out from training")
+            logging.warning(
+                "no --calibration.episodes: calibrating on every episode, which should be held out from training"
+            )
         preds, targets, valid = calibration_pairs(
-            policy, preprocessor, cfg.calibration.repo_id, cfg.calibration.root, cfg.calibration.episodes, cfg.calibration.batch_size
+            policy,
+            preprocessor,
+            cfg.calibration.repo_id,
+            cfg.calibration.root,
+            cfg.calibration.episodes,
+            cfg.calibration.batch_size,
         )
         q0 = policy.intervals.calibrate(preds, targets, valid)
         q0["frames"] = int(preds.shape[0])

@@ -8,9 +8,9 @@ import draccus
 import numpy as np
 import pytest
 import torch
+from conftest import small_config
 from safetensors.torch import load_file
 
-from conftest import small_config
 from lerobot_conformal.dagger.config import DaggerConfig, ExpertShift
 from lerobot_conformal.dagger.gates import ConformalGateConfig
 from lerobot_conformal.dagger.loop import run_dagger
@@ -67,14 +67,15 @@ def test_metrics_report_and_figure(small_run):
     assert "report.png" in (cfg.output_dir / "report.md").read_text()
 
 
-def test_rerun_recording_has_one_entry_per_loop_step(small_run):
-    from test_viz import read_rrd
+def test_rerun_recording_has_one_entry_per_loop_step(small_run, read_rrd):
 
     cfg, report = small_run
     entries = read_rrd(cfg.output_dir / "run.rrd")
     steps = sorted(row["step"] for row in entries["/plots/uncertainty/u"] if row.get("step") is not None)
     assert steps == list(range(sum(m["steps"] for m in report["rounds"])))
-    assert {row["episode"] for row in entries["/world/tube"] if row.get("episode") is not None} == set(range(cfg.total_episodes))
+    assert {row["episode"] for row in entries["/world/tube"] if row.get("episode") is not None} == set(
+        range(cfg.total_episodes)
+    )
 
 
 def test_fine_tuning_changes_weights_and_re_warm_starts_the_trackers(small_run):
@@ -92,7 +93,9 @@ def test_fine_tuning_changes_weights_and_re_warm_starts_the_trackers(small_run):
     assert any(not torch.equal(deployed[k], tuned[k]) for k in deployed if k.startswith("base."))
     # The quantiles moved; counters and warm start were kept.
     q_keys = [k for k in deployed if k.startswith("iqt_state.") and k.endswith("__q")]
-    kept = [k for k in deployed if k.startswith("iqt_state.") and ("labels" in k or "steps" in k or "q0" in k)]
+    kept = [
+        k for k in deployed if k.startswith("iqt_state.") and ("labels" in k or "steps" in k or "q0" in k)
+    ]
     assert q_keys and kept
     assert any(not torch.equal(deployed[k], tuned[k]) for k in q_keys)
     assert all(torch.equal(deployed[k], tuned[k]) for k in kept)
@@ -133,7 +136,9 @@ def test_resume_after_an_interruption_inside_the_loop(tmp_path, monkeypatch):
     resumed = small_config(tmp_path / "run", rounds=2, episodes_per_round=2, resume=True)
     report = run_dagger(resumed, progress=False)
     assert report["complete"]
-    episodes = [json.loads(line)["episode"] for line in (cfg.output_dir / "episodes.jsonl").read_text().splitlines()]
+    episodes = [
+        json.loads(line)["episode"] for line in (cfg.output_dir / "episodes.jsonl").read_text().splitlines()
+    ]
     assert episodes == list(range(cfg.total_episodes))  # none lost, none twice
     assert load_deployment(cfg).num_episodes == cfg.total_episodes
 

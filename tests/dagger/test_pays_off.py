@@ -41,13 +41,15 @@ def test_each_expert_is_recognised_as_following_its_own_strategy(strategy):
             obs, _ = world.reset(env, seed)
             path = []
             for _ in range(world.max_steps):
-                path.append(world.effector_position(world.state_observation(obs, env)[0]))
+                path.append(world.effector_position(world.state_observation(env, obs)[0]))
                 action = expert.act(world.expert_observation(env, obs)) + rng.normal(0.0, 0.3, 4)
                 obs, _, terminated, truncated, _ = env.step(np.clip(action, -1, 1).astype(np.float32))
                 if terminated or truncated:
                     break
             path = np.array(path)
-            assert path_distance(path, evaluator.reference_path(strategy, seed, (0.0, 0.0))) > 0.002  # not the same path
+            assert (
+                path_distance(path, evaluator.reference_path(strategy, seed, (0.0, 0.0))) > 0.002
+            )  # not the same path
             assert evaluator.followed_strategy(path, seed, (0.0, 0.0)) == strategy
     finally:
         env.close()
@@ -96,7 +98,11 @@ def test_tau_scale_without_a_warm_start_is_refused_before_anything_is_written(tm
     with pytest.raises(ValueError, match="calibration_demos"):
         DaggerConfig(policy=PolicySource(calibration_demos=0), output_dir=tmp_path / "x")
     # with an explicit tau, or a gate that has no threshold, it is accepted
-    DaggerConfig(policy=PolicySource(calibration_demos=0), gate=ConformalGateConfig(tau_scale=None), output_dir=tmp_path / "x")
+    DaggerConfig(
+        policy=PolicySource(calibration_demos=0),
+        gate=ConformalGateConfig(tau_scale=None),
+        output_dir=tmp_path / "x",
+    )
     DaggerConfig(policy=PolicySource(calibration_demos=0), gate=HumanGateConfig(), output_dir=tmp_path / "x")
     # a plain ACT checkpoint is wrapped without calibration data: refused up front
     cfg = DaggerConfig(policy=PolicySource(path=str(tiny_act_checkpoint)), output_dir=tmp_path / "y")
@@ -106,9 +112,15 @@ def test_tau_scale_without_a_warm_start_is_refused_before_anything_is_written(tm
 
 
 def test_each_round_is_scored_against_its_own_expert():
-    cfg = DaggerConfig(shift=ExpertShift(kind="sudden", before="left", after="right", at_episode=20), rounds=4, episodes_per_round=10)
+    cfg = DaggerConfig(
+        shift=ExpertShift(kind="sudden", before="left", after="right", at_episode=20),
+        rounds=4,
+        episodes_per_round=10,
+    )
     assert [cfg.regime(r)[0] for r in range(5)] == ["left", "left", "right", "right", "right"]
-    env_shift = DaggerConfig(shift=ExpertShift(kind="environment", at_episode=10), rounds=2, episodes_per_round=10)
+    env_shift = DaggerConfig(
+        shift=ExpertShift(kind="environment", at_episode=10), rounds=2, episodes_per_round=10
+    )
     assert env_shift.regime(0) == ("left", (0.0, 0.0)) and env_shift.regime(2)[1] != (0.0, 0.0)
 
 
@@ -138,8 +150,14 @@ def test_the_policy_replans_before_acting_once_the_expert_has_acted(small_run, t
     env = world.make_env(False)
     try:
         gate = make_gate(cfg.gate)
-        gate.prepare(GateSetup(policy=policy, preprocessor=pre, directory=tmp_path, seed=0, batch_size=8, finetune_steps=0))
-        result = run_episode(EpisodeContext(policy, pre, post, world, env, world.make_expert("left"), gate, cfg), 0)
+        gate.prepare(
+            GateSetup(
+                policy=policy, preprocessor=pre, directory=tmp_path, seed=0, batch_size=8, finetune_steps=0
+            )
+        )
+        result = run_episode(
+            EpisodeContext(policy, pre, post, world, env, world.make_expert("left"), gate, cfg), 0
+        )
     finally:
         env.close()
     labelled = np.array(result.sources) > 0
@@ -182,17 +200,19 @@ def test_metrics_carry_autonomy_and_per_group_coverage(small_run):
 
 def test_weighted_training_fits_the_heavier_episode_better(tmp_path, synthetic_dataset):
     """Training with all weight on one episode fits it better than uniform weights do."""
+    from conftest import tiny_act_config
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.act.modeling_act import ACTPolicy
     from lerobot.policies.factory import make_pre_post_processors
 
-    from conftest import tiny_act_config
     from lerobot_conformal.training import train_policy
 
     dataset = LeRobotDataset(synthetic_dataset["repo_id"], root=synthetic_dataset["root"])
     end = int(dataset.meta.episodes["dataset_to_index"][0])
     frames = [dataset[i] for i in range(end)]
-    observation = {k: torch.stack([f[k] for f in frames]) for k in ("observation.state", "observation.environment_state")}
+    observation = {
+        k: torch.stack([f[k] for f in frames]) for k in ("observation.state", "observation.environment_state")
+    }
     target = torch.stack([f["action"] for f in frames]).numpy()
     weights = np.zeros(dataset.meta.total_episodes)
     weights[0] = 1.0
@@ -215,7 +235,9 @@ def test_weighted_training_fits_the_heavier_episode_better(tmp_path, synthetic_d
 def test_recalibrate_moves_every_tracker_or_none_and_keeps_the_counters():
     from lerobot_conformal.intervals import ChunkIntervals, ScoreGroup
 
-    intervals = ChunkIntervals(2, 3, [ScoreGroup("position", [0], "norm"), ScoreGroup("yaw", [1], "signed")], alpha=0.1)
+    intervals = ChunkIntervals(
+        2, 3, [ScoreGroup("position", [0], "norm"), ScoreGroup("yaw", [1], "signed")], alpha=0.1
+    )
     intervals.set_q0(signed=np.full((3, 1, 2), 5.0), norm=np.full((3, 1), 5.0))
     intervals.record(0, np.zeros((3, 2)))
     intervals.observe(0, np.array([0.1, 0.1]), 1.0)  # one label: counters move
@@ -243,10 +265,11 @@ def test_recalibrate_moves_every_tracker_or_none_and_keeps_the_counters():
 
 def test_fine_tune_weights_zero_the_held_out_segments_of_the_round():
     from lerobot_conformal.dagger.loop import finetune_weights
-
     from lerobot_conformal.dagger.state import RunState
 
-    state = RunState("conformal_reach", "conformal", "live", train_rounds=[-1, -1, 0, 0, 1], heldout={"0": [3]})
+    state = RunState(
+        "conformal_reach", "conformal", "live", train_rounds=[-1, -1, 0, 0, 1], heldout={"0": [3]}
+    )
     np.testing.assert_allclose(finetune_weights(state, 5, 0, 1.0), [1, 1, 1, 0, 1])
     assert finetune_weights(state, 5, 1, 1.0) is None  # round 1 held nothing out: uniform
     np.testing.assert_allclose(finetune_weights(state, 5, 0, 0.5), [0.5, 0.5, 1, 0, 1])  # no negative age
@@ -269,22 +292,45 @@ def test_set_q_with_a_window_scale_restarts_the_step_scale():
 def test_runs_with_a_cache_dir_share_one_base(tmp_path, monkeypatch):
     """The second run with the same base settings trains nothing and starts from the very
     same weights; a different base setting gets its own entry."""
+    from conftest import small_config
     from safetensors.torch import load_file
 
-    from conftest import small_config
     from lerobot_conformal.dagger import loop
 
-    policy = dict(demos=4, calibration_demos=2, train_steps=10, chunk_size=5, n_action_steps=1, dim_model=32, cache_dir=str(tmp_path / "cache"))
+    policy = dict(
+        demos=4,
+        calibration_demos=2,
+        train_steps=10,
+        chunk_size=5,
+        n_action_steps=1,
+        dim_model=32,
+        cache_dir=str(tmp_path / "cache"),
+    )
     short = dict(rounds=1, episodes_per_round=1, finetune_steps=0, eval_episodes=0)
     loop.run_dagger(small_config(tmp_path / "a", policy=PolicySource(**policy), **short), progress=False)
     from lerobot_conformal.dagger import bootstrap
 
-    monkeypatch.setattr(bootstrap, "train_policy", lambda **kw: pytest.fail("the cached base was trained again"))
-    loop.run_dagger(small_config(tmp_path / "b", policy=PolicySource(**policy), gate=ConformalGateConfig(p_h=0.5, tau_scale=None), **short), progress=False)
-    weights = [load_file(tmp_path / run / "checkpoints" / "initial" / "model.safetensors") for run in ("a", "b")]
+    monkeypatch.setattr(
+        bootstrap, "train_policy", lambda **kw: pytest.fail("the cached base was trained again")
+    )
+    loop.run_dagger(
+        small_config(
+            tmp_path / "b",
+            policy=PolicySource(**policy),
+            gate=ConformalGateConfig(p_h=0.5, tau_scale=None),
+            **short,
+        ),
+        progress=False,
+    )
+    weights = [
+        load_file(tmp_path / run / "checkpoints" / "initial" / "model.safetensors") for run in ("a", "b")
+    ]
     assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0] if k.startswith("base."))
     entries = sorted(p.name for p in (tmp_path / "cache").iterdir())
     assert len(entries) == 1 and (tmp_path / "cache" / entries[0] / "base").is_dir()
     monkeypatch.undo()
-    loop.run_dagger(small_config(tmp_path / "c", policy=PolicySource(**{**policy, "train_steps": 11}), **short), progress=False)
+    loop.run_dagger(
+        small_config(tmp_path / "c", policy=PolicySource(**{**policy, "train_steps": 11}), **short),
+        progress=False,
+    )
     assert len(list((tmp_path / "cache").iterdir())) == 2
