@@ -130,7 +130,7 @@ def run_episode(run: EpisodeContext, index: int, round_index: int = 0) -> Episod
             gate.replan()
         with torch.no_grad():
             robot_action = post(policy.select_action(batch))[0].cpu().numpy().astype(np.float64)
-        interval = policy.current_interval()
+        interval = policy.last_chunk_interval()
         lo, hi = interval.lo[0], interval.hi[0]
         u = float(policy.last_uncertainty[0])
         step = StepContext(t, raw, batch, interval.prediction[0], lo, hi, u, policy)

@@ -60,11 +60,11 @@ def test_interval_contains_prediction_widens_and_narrows(tiny_act_checkpoint, ob
         for _ in range(n):
             action = post(policy.select_action(pre(next(stream))))[0].numpy()
             np.testing.assert_allclose(policy.last_prediction[0], action, atol=1e-5)  # real units
-            interval = policy.current_interval()
+            interval = policy.last_chunk_interval()
             assert np.all(interval.lo[0] <= action + 1e-6) and np.all(action <= interval.hi[0] + 1e-6)
             label = action + (0.5 if phase == "shifted" else 0.0)
             policy.observe(label, p=1.0)
-        widths.append(policy.current_interval().width[0].copy())
+        widths.append(policy.last_chunk_interval().width[0].copy())
     start = 2 * 0.05
     assert np.all(widths[0] > start)  # a shifted expert widened both groups
     assert np.all(widths[1] < widths[0])  # labels equal to the prediction narrowed them
@@ -84,7 +84,7 @@ def test_label_updates_each_horizon_from_the_prediction_made_h_steps_earlier(
     issued = []  # the quantiles each chunk's interval was issued with (when it was predicted)
     for t, obs in enumerate(observations(5, 12)):
         policy.select_action(pre(obs))
-        chunks.append(policy.current_interval().prediction.copy())  # rows are steps t, t+1, ...
+        chunks.append(policy.last_chunk_interval().prediction.copy())  # rows are steps t, t+1, ...
         issued.append(expected.copy())
         label = rng.normal(size=4)
         p = 0.5
@@ -116,7 +116,7 @@ def test_diffusion_chunk_is_the_executed_slice(tiny_diffusion_checkpoint, observ
     for obs in observations(2, 8):
         executed.append(post(policy.select_action(pre(obs)))[0].numpy())
         if len(executed) == 1:
-            first_chunk = policy.current_interval().prediction.copy()
+            first_chunk = policy.last_chunk_interval().prediction.copy()
         policy.observe(None, 0.5)
     assert policy.intervals.horizon == 4  # n_action_steps
     np.testing.assert_allclose(first_chunk, np.stack(executed[:4]), atol=1e-5)
@@ -308,7 +308,7 @@ def test_normalised_scores_give_state_dependent_intervals(
     sigma = policy._run.sigma
     assert sigma.shape == policy._run.chunk[0].shape and np.all(sigma >= settings.spread_floor)
     assert sigma.max() > settings.spread_floor  # the spread is really measured
-    interval = policy.current_interval()
+    interval = policy.last_chunk_interval()
     offset = policy._run.last_step - policy._run.chunk_step
     np.testing.assert_allclose(interval.hi - interval.prediction, 0.5 * sigma[offset:], rtol=1e-9)
     # The label equal to this step's prediction scores 0 at this horizon: its trackers go down.

@@ -68,12 +68,12 @@ def test_covered_agrees_with_contains_when_a_quantile_is_below_zero(
     policy.reset()
     obs = next(observations(3, 1))
     policy.select_action(pre(obs))
-    interval = policy.current_interval()
+    interval = policy.last_chunk_interval()
     label = interval.prediction[0].copy()
     assert policy.intervals.contains(interval, 0, label)
     assert policy.observe(label, 1.0)["covered"] is True
     policy.select_action(pre(obs))
-    outside = policy.current_interval().prediction[0] + 0.05
+    outside = policy.last_chunk_interval().prediction[0] + 0.05
     assert policy.observe(outside, 1.0)["covered"] is False
 
 

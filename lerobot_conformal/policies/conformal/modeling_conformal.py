@@ -343,8 +343,9 @@ class ConformalPolicy(PreTrainedPolicy):
             raise ValueError("no prediction yet: call select_action or predict_action_chunk first")
         return self._run.last_step - self._run.chunk_step
 
-    def current_interval(self, batch_index: int = 0) -> ChunkInterval:
-        """The interval of the current chunk from the last step on (rows offset..)."""
+    def last_chunk_interval(self, batch_index: int = 0) -> ChunkInterval:
+        """The last step's interval as a ChunkInterval (its chunk from that step on); `last_interval`
+        is the same as (lo, hi) arrays over the batch."""
         key = ("interval", batch_index)
         if key not in self._run.cache:
             offset = self._offset
@@ -361,7 +362,7 @@ class ConformalPolicy(PreTrainedPolicy):
     def last_interval(self) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi), each (B, rows, D) in real units: the current chunk from the last step on."""
         intervals = (
-            [self.current_interval(b) for b in range(self._run.chunk.shape[0])]
+            [self.last_chunk_interval(b) for b in range(self._run.chunk.shape[0])]
             if self._run.chunk is not None
             else []
         )
@@ -424,7 +425,7 @@ class ConformalPolicy(PreTrainedPolicy):
         if label is not None and label.shape == (self.action_dim,) and np.isfinite(label).all():
             # Whether the label lay in the interval shown for this step, per score group and
             # in all (clamped at the prediction when a quantile is below 0), before it moves.
-            group_covered = self.intervals.group_contains(self.current_interval(), 0, label)
+            group_covered = self.intervals.group_contains(self.last_chunk_interval(), 0, label)
             covered = bool(group_covered.all())
         result = self.intervals.observe(self._run.last_step, label, p)  # validates, then updates
         self._run.observed_step = self._run.last_step
