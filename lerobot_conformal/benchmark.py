@@ -17,9 +17,12 @@ from __future__ import annotations
 
 import json
 import logging
-import multiprocessing
+import shutil
+import subprocess
+import sys
 import time
-from dataclasses import dataclass, field, replace
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -217,30 +220,38 @@ def write_records(cfg: BenchConfig, cells: list[Cell]) -> int:
 
 
 # --------------------------------------------------------------------------- running
-def run_cell(args: tuple[Cell, str, str]) -> tuple[str, float, str | None]:
-    """Run (or resume) one cell in this process; returns (name, seconds, error or None)."""
-    cell, tier, root = args
+def run_cell(cell: Cell, tier: str, root: Path) -> None:
+    """Run (or resume) one cell in this process."""
     import datasets
 
     from lerobot_conformal.dagger.loop import run_dagger
 
     datasets.disable_progress_bars()
-    out = Path(root) / cell.name
-    started = time.perf_counter()
+    out = root / cell.name
     if finished_report(out) is not None:
-        return cell.name, 0.0, None
-    cfg = cell_config(cell, tier, out, Path(root) / "bases")
+        return
+    cfg = cell_config(cell, tier, out, root / "bases")
     cfg.resume = (out / "state.json").exists()
     if not cfg.resume and out.exists():  # a run that died before its first state.json
-        import shutil
-
         shutil.rmtree(out)
-    try:
-        run_dagger(cfg, progress=False)
-    except Exception as error:  # one failed cell must not stop the grid: it is reported
-        logger.exception("cell %s failed", cell.name)
-        return cell.name, time.perf_counter() - started, f"{type(error).__name__}: {error}"
-    return cell.name, time.perf_counter() - started, None
+    run_dagger(cfg, progress=False)
+
+
+def run_cell_process(job: tuple[Cell, str, Path]) -> tuple[str, float, str | None]:
+    """Run one cell in its own Python process (a crash or a leak stays there, and lerobot's
+    trainer may start its loader workers); returns (name, seconds, error or None)."""
+    cell, tier, root = job
+    started = time.perf_counter()
+    log = root / cell.name / "run.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    argv = [sys.executable, "-m", "lerobot_conformal.benchmark", json.dumps(asdict(cell)), tier, str(root)]
+    with log.open("a") as handle:
+        done = subprocess.run(argv, stdout=handle, stderr=subprocess.STDOUT)
+    error = None
+    if done.returncode != 0:
+        lines = log.read_text(errors="replace").strip().splitlines()
+        error = f"exit {done.returncode}: {lines[-1] if lines else ''} (see {log})"
+    return cell.name, time.perf_counter() - started, error
 
 
 def select(cfg: BenchConfig) -> list[Cell]:
@@ -263,27 +274,27 @@ def run_grid(cfg: BenchConfig, progress: bool = True) -> dict:
         unit="run",
         disable=not progress,
     )
-    jobs = [(c, cfg.tier, str(cfg.output_dir)) for c in todo]
+    jobs = [(c, cfg.tier, cfg.output_dir) for c in todo]
     # Bases (and ensemble members) are cached per seed: the first run of a seed builds them,
     # later ones wait on the cache lock and reuse them.
-    if cfg.workers == 1:
-        results = map(run_cell, jobs)
-        pool = None
-    else:
-        pool = multiprocessing.get_context("spawn").Pool(cfg.workers, maxtasksperchild=1)
-        results = pool.imap(run_cell, jobs)
     log = cfg.output_dir / "bench_log.jsonl"
-    try:
-        for name, seconds, error in results:
-            with log.open("a") as f:
-                f.write(json.dumps({"cell": name, "seconds": round(seconds, 1), "error": error}) + "\n")
-            if error:
-                failed[name] = error
-            write_records(cfg, cells)
-            bar.update(1)
-            bar.set_postfix(last=f"{seconds / 60:.1f} min", failed=len(failed))
-    finally:
-        if pool is not None:
-            pool.terminate()
-        bar.close()
+    with ThreadPoolExecutor(max_workers=cfg.workers) as pool:
+        try:
+            for name, seconds, error in pool.map(run_cell_process, jobs):
+                with log.open("a") as f:
+                    f.write(json.dumps({"cell": name, "seconds": round(seconds, 1), "error": error}) + "\n")
+                if error:
+                    failed[name] = error
+                write_records(cfg, cells)
+                bar.update(1)
+                bar.set_postfix(last=f"{seconds / 60:.1f} min", failed=len(failed))
+        finally:
+            bar.close()
     return {"done": write_records(cfg, cells), "failed": failed, "records": str(cfg.records)}
+
+
+if __name__ == "__main__":  # one cell, in its own process (run_cell_process)
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(message)s")
+    fields = json.loads(sys.argv[1])
+    fields["gate_overrides"] = tuple(tuple(pair) for pair in fields["gate_overrides"])
+    run_cell(Cell(**fields), sys.argv[2], Path(sys.argv[3]))
