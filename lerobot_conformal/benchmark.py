@@ -242,7 +242,7 @@ def run_cell_process(job: tuple[Cell, str, Path]) -> tuple[str, float, str | Non
     trainer may start its loader workers); returns (name, seconds, error or None)."""
     cell, tier, root = job
     started = time.perf_counter()
-    log = root / cell.name / "run.log"
+    log = root / "logs" / (cell.name.replace("/", "__") + ".log")  # beside the run: its dir starts empty
     log.parent.mkdir(parents=True, exist_ok=True)
     argv = [sys.executable, "-m", "lerobot_conformal.benchmark", json.dumps(asdict(cell)), tier, str(root)]
     with log.open("a") as handle:
