@@ -28,6 +28,7 @@ from typing import Any
 
 from lerobot_conformal.dagger.config import DaggerConfig, ExpertShift, PolicySource
 from lerobot_conformal.dagger.gates import GateConfig, gate_names
+from lerobot_conformal.envs.worlds import get_world
 
 logger = logging.getLogger(__name__)
 
@@ -101,7 +102,7 @@ def grid(tier: str) -> list[Cell]:
     # 2. No shift (does anyone spend labels for nothing?), then drift and environment shift.
     for shift in ("none", "gradual", "environment"):
         add("conformal_reach", "act", shift, 0.2, gates)
-    # 3. Matched start: every thresholded gate calibrated to a 5% robot label rate in round 0.
+    # 3. Matched start: every thresholded gate steered to a 5% robot label rate in round 0.
     thresholded = ["conformal", "random", "safe", "lazy", "ensemble", "thrifty"]
     add("conformal_reach", "act", "sudden", 0.2, thresholded, "target_rate_0.05", (("target_rate", 0.05),))
     # 4. The paper's other human rates.
@@ -135,10 +136,7 @@ def cell_config(cell: Cell, tier: str, out: Path, cache: Path) -> DaggerConfig:
     """The DaggerConfig of a cell: the project defaults plus what the cell varies."""
     gate_cls = GateConfig.get_choice_class(cell.gate)
     gate_kwargs: dict[str, Any] = {"p_h": cell.p_h, **dict(cell.gate_overrides)}
-    if cell.world == "panda_pick":
-        before, after = "top", "side"
-    else:
-        before, after = "left", "right"
+    before, after = get_world(cell.world).strategies[:2]  # the expert's first two ways (reach: left, right)
     shift = ExpertShift(kind=cell.shift, before=before, after=after, at_episode=40)
     if cell.shift == "gradual":
         shift = replace(shift, duration=40)  # the new way takes over across two rounds

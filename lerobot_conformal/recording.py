@@ -9,6 +9,7 @@ intervals, ...).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import IntEnum
 from pathlib import Path
 from typing import Any
 
@@ -113,6 +114,14 @@ def image_shape_of(world: World, env, images: bool, seed: int = 0) -> tuple[int,
 
 
 # ------------------------------------------------------------------ deployment episodes
+class QuerySource(IntEnum):
+    """Who labelled a deployment step (the dataset's `query_source` column)."""
+
+    NONE = 0  # nobody: the robot acted on its own
+    ROBOT = 1  # the robot asked (its gate's coin)
+    HUMAN = 2  # the human stepped in on their own (the p_h coin)
+
+
 def deployment_features(action_dim: int) -> dict[str, dict]:
     """Per-frame features of deployment episodes, beyond the world's observation/action."""
     vector = {"dtype": "float32", "shape": (action_dim,), "names": None}

@@ -26,9 +26,9 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from lerobot_conformal.dagger.sources import QuerySource
-from lerobot_conformal.envs.worlds import World, get_world
+from lerobot_conformal.envs.worlds import World
 from lerobot_conformal.intervals import ScoreGroup
+from lerobot_conformal.recording import QuerySource
 
 VIZ_MODES = ("save", "spawn", "connect")
 
@@ -41,7 +41,7 @@ class TubeLogger:
         self,
         world: World,
         groups: Sequence[ScoreGroup],
-        tau: float,
+        tau: float | None,
         mode: str = "save",
         path: str | Path | None = None,
         display_ip: str | None = None,
@@ -51,7 +51,7 @@ class TubeLogger:
         if mode not in VIZ_MODES:
             raise ValueError(f"viz mode must be one of {VIZ_MODES}, got {mode!r}")
         self.world = world
-        self.tau = float(tau)
+        self.tau = None if tau is None else float(tau)
         position = next((g for g in groups if g.name == "position"), None)
         self.position = position if position is not None and len(position.dims) == 3 else None
         self.recording = rr.RecordingStream(app_id)
@@ -107,12 +107,12 @@ class TubeLogger:
         )
 
     @classmethod
-    def from_config(cls, cfg, policy, out: Path, world: World | None = None) -> TubeLogger:
-        """The logger of a deployment run (a DaggerConfig): its viz settings, the policy's
-        score groups and tau, `world` (default: the one cfg.world names)."""
+    def from_config(cls, cfg, policy, out: Path, world: World, tau: float | None) -> TubeLogger:
+        """The logger of a deployment run (a DaggerConfig): its viz settings, the policy's score
+        groups, the run's world and the conformal gate's tau (None: no tau line)."""
         return cls(
-            world if world is not None else get_world(cfg.world), policy.intervals.groups, policy.config.conformal.ask.tau,
-            mode=cfg.viz, path=out / "run.rrd", display_ip=cfg.display_ip, display_port=cfg.display_port,
+            world, policy.intervals.groups, tau, mode=cfg.viz, path=out / "run.rrd", display_ip=cfg.display_ip,
+            display_port=cfg.display_port,
         )  # fmt: skip
 
     def _blueprint(self) -> rrb.Blueprint:
@@ -158,7 +158,8 @@ class TubeLogger:
         # rr.log per scalar per step cost ~0.1 ms each, most of the logging time.
         series = self._series
         series.setdefault("plots/uncertainty/u", []).append(float(uncertainty))
-        series.setdefault("plots/uncertainty/tau", []).append(self.tau)
+        if self.tau is not None:
+            series.setdefault("plots/uncertainty/tau", []).append(self.tau)
         series.setdefault("plots/coverage/running", []).append(self._covered / self._steps)
         for name, flag in (
             ("plots/queries/robot", source == QuerySource.ROBOT),

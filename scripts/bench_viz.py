@@ -34,7 +34,7 @@ def main() -> None:
     from lerobot_conformal.dagger.config import DaggerConfig, PolicySource
     from lerobot_conformal.dagger.episode import EpisodeContext, run_episode
     from lerobot_conformal.dagger.gates import ConformalGateConfig, GateSetup, make_gate
-    from lerobot_conformal.envs.demos import DemosConfig, record_demos
+    from lerobot_conformal.demos import DemosConfig, record_demos
     from lerobot_conformal.envs.worlds import get_world
     from lerobot_conformal.policies.conformal.wrapping import PolicyPath, WrapConfig, wrap_checkpoint
     from lerobot_conformal.recording import DatasetTarget
@@ -73,7 +73,9 @@ def main() -> None:
                 finetune_steps=0,
             )
         )
-        logger = TubeLogger.from_config(DaggerConfig(images=True, viz="save", output_dir=tmp), policy, tmp)
+        logger = TubeLogger.from_config(
+            DaggerConfig(images=True, viz="save", output_dir=tmp), policy, tmp, world, gate.threshold
+        )
         times = {"off": [], "on": []}
         steps = {"off": 0, "on": 0}
         for episode in range(2 * args.episodes + 2):

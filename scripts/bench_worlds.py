@@ -15,7 +15,7 @@ from pathlib import Path
 import datasets
 from benchdocs import write_section  # scripts/ is sys.path[0] when a script runs
 
-from lerobot_conformal.envs.demos import DemosConfig, record_demos
+from lerobot_conformal.demos import DemosConfig, record_demos
 from lerobot_conformal.envs.worlds import get_world
 from lerobot_conformal.recording import DatasetTarget
 

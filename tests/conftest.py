@@ -68,7 +68,7 @@ def synthetic_dataset(tmp_path_factory):
     return {"repo_id": "test/synthetic", "root": root}
 
 
-def tiny_act_config(**overrides):
+def make_tiny_act_config(**overrides):
     from lerobot.policies.act.configuration_act import ACTConfig
 
     kwargs = dict(
@@ -79,7 +79,7 @@ def tiny_act_config(**overrides):
     return ACTConfig(**kwargs)
 
 
-def tiny_diffusion_config(**overrides):
+def make_tiny_diffusion_config(**overrides):
     from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 
     kwargs = dict(
@@ -102,21 +102,20 @@ def _train_tiny(name, config, steps, synthetic_dataset, tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tiny_act_checkpoint(synthetic_dataset, tmp_path_factory):
-    return _train_tiny("act", tiny_act_config(), 20, synthetic_dataset, tmp_path_factory)
+    return _train_tiny("act", make_tiny_act_config(), 20, synthetic_dataset, tmp_path_factory)
 
 
 @pytest.fixture(scope="session")
 def tiny_diffusion_checkpoint(synthetic_dataset, tmp_path_factory):
-    return _train_tiny("diffusion", tiny_diffusion_config(), 10, synthetic_dataset, tmp_path_factory)
+    return _train_tiny("diffusion", make_tiny_diffusion_config(), 10, synthetic_dataset, tmp_path_factory)
 
 
-def small_config(out, **overrides):
+def make_small_config(out, **overrides):
     """A deployment run small enough for the tests: tiny ACT, 2 rounds x 2 episodes, a
     sudden shift at episode 2, 2 autonomous evaluation episodes, recency-weighted fine-tune,
     a re-warm-start after it."""
-    from lerobot_conformal.dagger.config import DaggerConfig, DeploymentConformal, ExpertShift, PolicySource
+    from lerobot_conformal.dagger.config import DaggerConfig, ExpertShift, PolicySource
     from lerobot_conformal.dagger.gates import ConformalGateConfig
-    from lerobot_conformal.policies.conformal.configuration_conformal import AskRule
 
     kwargs = dict(
         world="conformal_reach",
@@ -124,8 +123,7 @@ def small_config(out, **overrides):
         policy=PolicySource(
             demos=8, calibration_demos=2, train_steps=60, chunk_size=5, n_action_steps=1, dim_model=32
         ),
-        conformal=DeploymentConformal(ask=AskRule(rule="hard", tau=1.5)),
-        gate=ConformalGateConfig(p_h=0.2, handover_steps=1, tau_scale=None),
+        gate=ConformalGateConfig(p_h=0.2, handover_steps=1, tau=1.5),
         rounds=2,
         episodes_per_round=2,
         finetune_steps=5,
@@ -146,7 +144,7 @@ def small_run(tmp_path_factory):
     from lerobot_conformal.dagger.loop import run_dagger
 
     out = tmp_path_factory.mktemp("dagger") / "run"
-    cfg = small_config(out, viz="save")
+    cfg = make_small_config(out, viz="save")
     report = run_dagger(cfg, progress=False)
     return cfg, report
 
@@ -168,3 +166,15 @@ def read_rrd():
         return entries
 
     return read
+
+
+@pytest.fixture
+def tiny_act_config():
+    """A factory: a tiny CPU ACT config (keyword overrides)."""
+    return make_tiny_act_config
+
+
+@pytest.fixture
+def small_config():
+    """A factory: small_config(out, **overrides), a deployment run small enough for the tests."""
+    return make_small_config

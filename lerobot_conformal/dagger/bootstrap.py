@@ -19,7 +19,7 @@ from typing import Any
 import draccus
 
 from lerobot_conformal.dagger.config import DaggerConfig
-from lerobot_conformal.envs.demos import DemosConfig, record_demos
+from lerobot_conformal.demos import DemosConfig, record_demos
 from lerobot_conformal.policies.conformal.wrapping import (
     CalibrationSource,
     PolicyPath,

@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import lerobot_conformal.dagger.baselines  # noqa: F401  (registers the model-based gates)
 from lerobot_conformal.dagger.gates import ConformalGateConfig, GateConfig
 from lerobot_conformal.envs.shifts import ShiftSchedule
 from lerobot_conformal.intervals import ScoreGroup
-from lerobot_conformal.policies.conformal.configuration_conformal import ConformalSettings
+from lerobot_conformal.policies.conformal.configuration_conformal import AskRule, ConformalSettings
 from lerobot_conformal.recording import DatasetTarget
+
+logger = logging.getLogger(__name__)
 
 BASE_TYPES = ("act", "diffusion")
 RECORD_MODES = ("all", "intervened")
@@ -156,6 +158,11 @@ class DaggerConfig:
                 f"gate.type={self.gate.type} trains its models on the fresh base's demos and held-out demos: "
                 "it needs no --policy.path and --policy.calibration_demos > 0"
             )
+        if self.conformal.ask != AskRule():
+            raise ValueError(
+                "the deployment's ask rule is the gate's: use --gate.tau, --gate.tau_scale, --gate.rule and "
+                "--gate.beta, not --conformal.ask.* (the gate writes its rule into the policy it deploys)"
+            )
         if self.viz not in ("none", "save", "spawn", "connect"):
             raise ValueError(f"viz must be one of none, save, spawn, connect; got {self.viz!r}")
         if self.viz == "connect" and not self.display_ip:
@@ -176,3 +183,48 @@ class DaggerConfig:
         shift = self.shift
         strategy = shift.after if shift.probability_after(episode) >= 0.5 else shift.before
         return strategy, shift.layout_offset_for(episode)
+
+
+SHARED_GATE_FLAGS = ("type", "p_h", "handover_steps", "max_segment", "target_rate")
+
+
+def retarget_gate(argv: list[str]) -> list[str]:
+    """`--config_path=<yaml> --gate.type=NAME` with a file written for another gate: drop the
+    file's settings of that other gate (keeping the ones every gate shares, p_h, ...) so that
+    any gate runs on any config; returns the arguments to parse (a temporary config file in
+    place of the original when something was dropped)."""
+    import tempfile
+
+    import yaml
+
+    def value(flag: str) -> tuple[int, str] | None:
+        for i, arg in enumerate(argv):
+            if arg.startswith(flag + "="):
+                return i, arg.split("=", 1)[1]
+            if arg == flag and i + 1 < len(argv):
+                return i, argv[i + 1]
+        return None
+
+    path, gate = value("--config_path"), value("--gate.type")
+    if path is None or gate is None:
+        return argv
+    raw = yaml.safe_load(Path(path[1]).read_text()) or {}
+    section = raw.get("gate") or {}
+    if section.get("type", "conformal") == gate[1]:
+        return argv
+    dropped = sorted(k for k in section if k not in SHARED_GATE_FLAGS)
+    if not dropped:
+        return argv
+    logger.warning("--gate.type=%s: ignoring the %s gate's settings in %s: %s", gate[1], section.get("type", "conformal"),
+                   path[1], ", ".join(dropped))  # fmt: skip
+    raw["gate"] = {k: v for k, v in section.items() if k in SHARED_GATE_FLAGS}
+    raw["gate"]["type"] = gate[1]
+    handle = tempfile.NamedTemporaryFile("w", suffix=".yaml", prefix="retargeted_", delete=False)
+    yaml.safe_dump(raw, handle)
+    handle.close()
+    out = [
+        a
+        for i, a in enumerate(argv)
+        if not (i == path[0] or (argv[path[0]] == "--config_path" and i == path[0] + 1))
+    ]
+    return [*out, f"--config_path={handle.name}"]

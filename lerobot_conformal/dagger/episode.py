@@ -21,9 +21,8 @@ import torch
 
 from lerobot_conformal.dagger.config import DaggerConfig
 from lerobot_conformal.dagger.gates import Gate, StepContext
-from lerobot_conformal.dagger.sources import QuerySource
 from lerobot_conformal.envs.worlds import World
-from lerobot_conformal.recording import make_frame, observation_frame, policy_batch
+from lerobot_conformal.recording import QuerySource, make_frame, observation_frame, policy_batch
 
 
 @dataclass

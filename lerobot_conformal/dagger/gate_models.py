@@ -15,8 +15,12 @@ Q-networks are state-only even when the policy also sees images.
 
 from __future__ import annotations
 
+import contextlib
+import copy
+import fcntl
 import logging
 import shutil
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,25 +28,69 @@ import numpy as np
 import torch
 from torch import nn
 
+from lerobot_conformal.calibration import dataset_batches
+from lerobot_conformal.dagger.gates import STATE_KEYS, state_features
+
 logger = logging.getLogger(__name__)
 
-STATE_KEYS = ("observation.state", "observation.environment_state")
+
+class StateLog:
+    """Raw (unnormalised) state observations of deployment steps, kept so that features and
+    the ensemble's actions can be recomputed with the current preprocessor and members: the
+    fine-tune between rounds changes both."""
+
+    def __init__(self) -> None:
+        self.rows: dict[str, list[np.ndarray]] = {}
+
+    def __len__(self) -> int:
+        return len(next(iter(self.rows.values()), []))
+
+    def append(self, observation: dict) -> None:
+        for key in STATE_KEYS:
+            if key in observation:
+                value = observation[key]
+                value = value.detach().cpu().numpy() if isinstance(value, torch.Tensor) else np.asarray(value)
+                self.rows.setdefault(key, []).append(value.reshape(-1).astype(np.float32))
+
+    def batch(self, index=slice(None)) -> dict[str, torch.Tensor]:
+        return {k: torch.from_numpy(np.stack(v)[index]) for k, v in self.rows.items()}
+
+    def arrays(self, prefix: str) -> dict[str, np.ndarray]:
+        return {f"{prefix}{k}": np.stack(v) for k, v in self.rows.items() if v}
+
+    def load(self, arrays: dict[str, np.ndarray], prefix: str) -> None:
+        self.rows = {k[len(prefix) :]: list(v) for k, v in arrays.items() if k.startswith(prefix)}
 
 
-def state_features(batch: dict) -> np.ndarray:
-    """(B, F) float32: the normalised state vectors of a preprocessed policy batch (the last
-    observation step when the policy stacks several)."""
-    parts = []
-    for key in STATE_KEYS:
-        if key in batch:
-            value = batch[key]
-            value = value.detach().cpu().numpy() if isinstance(value, torch.Tensor) else np.asarray(value)
-            if value.ndim == 3:  # (B, n_obs_steps, F)
-                value = value[:, -1]
-            parts.append(value.reshape(value.shape[0], -1))
-    if not parts:
-        raise ValueError(f"the policy input has none of {STATE_KEYS}: the gate's models need a state vector")
-    return np.concatenate(parts, axis=1).astype(np.float32)
+def features_of(preprocessor, observations: dict[str, torch.Tensor], batch_size: int = 256) -> np.ndarray:
+    """Normalised state features of raw observations (N, ...) through a policy's preprocessor."""
+    n = len(next(iter(observations.values())))
+    out = [
+        state_features(preprocessor({k: v[i : i + batch_size] for k, v in observations.items()}))
+        for i in range(0, n, batch_size)
+    ]
+    return np.concatenate(out) if out else np.zeros((0, 0), dtype=np.float32)
+
+
+@contextlib.contextmanager
+def seeded(seed: int) -> Iterator[None]:
+    """Train a gate's models from `seed` without moving torch's global RNG: every gate of a
+    paired benchmark then reaches deployment in the same RNG state (Diffusion samples)."""
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        yield
+
+
+@contextlib.contextmanager
+def directory_lock(directory: Path) -> Iterator[None]:
+    """Runs sharing a cache entry (a benchmark's workers) build it once: the second waits."""
+    directory.mkdir(parents=True, exist_ok=True)
+    with open(directory / ".lock", "w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 class MLPHead(nn.Module):
@@ -98,8 +146,6 @@ def train_q_networks(q_nets: list[MLPHead], data: Transitions, steps: int, seed:
                      polyak: float = 0.995, batch_size: int = 256, lr: float = 1e-3) -> float:  # fmt: skip
     """Clipped double-Q TD learning of P(success) (sigmoid outputs, reward 1 on a successful
     final step), with Polyak-averaged target networks; returns the last batch's loss."""
-    import copy
-
     if len(data.features) == 0:
         return float("nan")
     generator = torch.Generator().manual_seed(seed)
@@ -142,22 +188,36 @@ def load_head(path: Path) -> MLPHead:
     return head
 
 
+def base_predictions(
+    policy, preprocessor, observations: dict[str, torch.Tensor], batch_size: int = 256
+) -> np.ndarray:
+    """(N, D): a ConformalPolicy's base, first predicted action per raw observation (real units)."""
+    n = len(next(iter(observations.values())))
+    rows = []
+    with torch.no_grad():
+        for i in range(0, n, batch_size):
+            policy.base.reset()  # offline mode: predict from the batch, not from queues
+            chunk = policy.base.predict_action_chunk(
+                preprocessor({k: v[i : i + batch_size] for k, v in observations.items()})
+            )
+            rows.append(policy.to_real_units(chunk)[:, 0])
+    policy.base.reset()
+    return np.concatenate(rows)
+
+
 def dataset_frames(policy, preprocessor, repo_id: str, root: str | Path, episodes: list[int], batch_size: int = 64,
                    predict: bool = True) -> dict[str, np.ndarray]:  # fmt: skip
     """Every frame of `episodes`: features (N, F), the expert's action (N, D), the policy's
-    first predicted action (N, D; a ConformalPolicy's base, real units), episode index (N,)
-    and whether the frame is its episode's last (N,)."""
-    from lerobot_conformal.calibration import dataset_batches
-
-    features, actions, predictions, episode, last = [], [], [], [], []
-    for observation, target, pad, index in dataset_batches(
+    first predicted action (N, D; a ConformalPolicy's base, real units) and the episode
+    index (N,)."""
+    features, actions, predictions, episode = [], [], [], []
+    for observation, target, _, index in dataset_batches(
         policy.config.base, repo_id, root, episodes, batch_size
     ):
         batch = preprocessor(observation)
         features.append(state_features(batch))
         actions.append(target[:, 0])
         episode.append(index)
-        last.append(pad[:, 1] if pad.shape[1] > 1 else np.ones(len(index), dtype=bool))
         if predict:
             with torch.no_grad():
                 policy.base.reset()
@@ -166,7 +226,7 @@ def dataset_frames(policy, preprocessor, repo_id: str, root: str | Path, episode
     policy.base.reset()
     out = {
         "features": np.concatenate(features), "actions": np.concatenate(actions).astype(np.float64),
-        "episode": np.concatenate(episode), "last": np.concatenate(last),
+        "episode": np.concatenate(episode),
     }  # fmt: skip
     if predict:
         out["predictions"] = np.concatenate(predictions)
@@ -174,17 +234,18 @@ def dataset_frames(policy, preprocessor, repo_id: str, root: str | Path, episode
 
 
 class EnsembleMembers:
-    """K - 1 lerobot policies beside the deployed one; `act(batch)` gives each member's
+    """K - 1 lerobot policies beside the deployed one; `act(observation)` gives each member's
     action for the step (real units), each keeping its own action queue in step with the
-    deployed policy's, so a member runs a forward pass exactly when the deployed policy does."""
+    deployed policy's, so a member runs a forward pass exactly when the deployed policy does.
+    `forward_passes` counts the passes made while deploying (offline predictions do not count)."""
 
     def __init__(self, directories: list[Path], device: str = "cpu") -> None:
         from lerobot.configs import PreTrainedConfig
         from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-        self.directories = [Path(d) for d in directories]
         self.policies, self.pre, self.post = [], [], []
-        for directory in self.directories:
+        self.forward_passes = 0
+        for directory in directories:
             config = PreTrainedConfig.from_pretrained(directory)
             policy = get_policy_class(config.type).from_pretrained(directory)
             policy.to(device).eval()
@@ -192,9 +253,6 @@ class EnsembleMembers:
             self.policies.append(policy)
             self.pre.append(pre)
             self.post.append(post)
-
-    def __len__(self) -> int:
-        return len(self.policies)
 
     def reset(self) -> None:
         for policy in self.policies:
@@ -205,28 +263,46 @@ class EnsembleMembers:
         actions = []
         with torch.no_grad():
             for policy, pre, post in zip(self.policies, self.pre, self.post):
-                actions.append(
-                    post(policy.select_action(pre(dict(observation))))[0].cpu().numpy().astype(np.float64)
-                )
+                predict = policy.predict_action_chunk
+
+                def counted(*args, predict=predict, **kwargs):
+                    self.forward_passes += 1
+                    return predict(*args, **kwargs)
+
+                policy.__dict__["predict_action_chunk"] = counted  # seen by select_action, this call only
+                try:
+                    action = post(policy.select_action(pre(dict(observation))))
+                finally:
+                    del policy.__dict__["predict_action_chunk"]
+                actions.append(action[0].cpu().numpy().astype(np.float64))
         return np.stack(actions)
+
+    def predict(self, observations: dict[str, torch.Tensor], batch_size: int = 256) -> np.ndarray:
+        """(K - 1, N, D): every member's first predicted action per raw observation (offline)."""
+        n = len(next(iter(observations.values())))
+        out = []
+        with torch.no_grad():
+            for policy, pre, post in zip(self.policies, self.pre, self.post):
+                rows = []
+                for i in range(0, n, batch_size):
+                    policy.reset()
+                    chunk = policy.predict_action_chunk(
+                        pre({k: v[i : i + batch_size] for k, v in observations.items()})
+                    )
+                    rows.append(post(chunk[:, 0]).cpu().numpy().astype(np.float64))
+                policy.reset()
+                out.append(np.concatenate(rows))
+        return np.stack(out)
 
     def predict_frames(
         self, repo_id: str, root: str | Path, episodes: list[int], base_config, batch_size: int = 64
     ) -> np.ndarray:
         """(K - 1, N, D): every member's first predicted action on every frame (real units)."""
-        from lerobot_conformal.calibration import dataset_batches
-
-        out = []
-        for policy, pre, post in zip(self.policies, self.pre, self.post):
-            rows = []
-            for observation, _, _, _ in dataset_batches(base_config, repo_id, root, episodes, batch_size):
-                with torch.no_grad():
-                    policy.reset()
-                    chunk = policy.predict_action_chunk(pre(observation))
-                rows.append(post(chunk[:, 0]).cpu().numpy().astype(np.float64))
-            policy.reset()
-            out.append(np.concatenate(rows))
-        return np.stack(out)
+        parts = [
+            self.predict(observation, batch_size)
+            for observation, _, _, _ in dataset_batches(base_config, repo_id, root, episodes, batch_size)
+        ]
+        return np.concatenate(parts, axis=1)
 
 
 def copy_checkpoint(source: Path, destination: Path) -> Path:

@@ -29,6 +29,9 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
+RATE_STEP = 0.1  # --gate.target_rate's threshold step (log scale) per step of round 0
+ROBOT_SOURCE = 1  # QuerySource.ROBOT (recording.QuerySource; not imported: gates stay free of datasets)
+
 
 @dataclass
 class StepContext:
@@ -44,9 +47,26 @@ class StepContext:
     @cached_property
     def features(self) -> np.ndarray:
         """The normalised state vector (F,) the gates' own models read."""
-        from lerobot_conformal.dagger.gate_models import state_features
-
         return state_features(self.batch)[0]
+
+
+STATE_KEYS = ("observation.state", "observation.environment_state")
+
+
+def state_features(batch: dict) -> np.ndarray:
+    """(B, F) float32: the normalised state vectors of a preprocessed policy batch (the last
+    observation step when the policy stacks several)."""
+    parts = []
+    for key in STATE_KEYS:
+        if key in batch:
+            value = batch[key]
+            value = value.detach().cpu().numpy() if hasattr(value, "detach") else np.asarray(value)
+            if value.ndim == 3:  # (B, n_obs_steps, F)
+                value = value[:, -1]
+            parts.append(value.reshape(value.shape[0], -1))
+    if not parts:
+        raise ValueError(f"the policy input has none of {STATE_KEYS}: the gate's models need a state vector")
+    return np.concatenate(parts, axis=1).astype(np.float32)
 
 
 @dataclass
@@ -173,9 +193,10 @@ class NeverGateConfig(GateConfig):
     has_threshold: ClassVar[bool] = False
 
     def __post_init__(self) -> None:
-        super().__post_init__()
         if self.p_h != 0.0:
-            raise ValueError(f"gate.type=never takes no labels at all: gate.p_h must be 0, got {self.p_h}")
+            logger.warning("gate.type=never takes no labels at all: gate.p_h %s is set to 0", self.p_h)
+            self.p_h = 0.0
+        super().__post_init__()
 
     def build(self) -> Gate:
         return FixedGate(self, 0.0)
@@ -221,7 +242,6 @@ class Gate(abc.ABC):
         self.threshold: float | None = None  # the value its score is compared with
         self.extra_forward_passes = 0  # policy forward passes beyond the deployed policy's own
         self.round_index = 0
-        self._rate_scores: list[float] = []  # --gate.target_rate: scores seen in round 0
 
     @property
     def name(self) -> str:
@@ -250,7 +270,10 @@ class Gate(abc.ABC):
         return True
 
     def end_step(self, ctx: StepContext, executed: np.ndarray, label: np.ndarray | None, source: int) -> None:
-        """The step is done: `executed` was applied, `label` is the expert's action if labelled."""
+        """The step is done: `executed` was applied, `label` is the expert's action if labelled.
+        Subclasses that override it call it too (the budget calibration lives here)."""
+        if self.config.target_rate is not None and self.round_index == 0:
+            self.steer_rate(source == ROBOT_SOURCE)
 
     def on_episode_end(self, success: bool) -> None:
         """The episode is over (refit thresholds, clear per-episode state)."""
@@ -258,14 +281,22 @@ class Gate(abc.ABC):
     def replan(self) -> None:
         """Control came back to the robot (the deployed policy replans; models with queues too)."""
 
+    def write_rule(self, policy) -> None:
+        """Make the policy's own config carry the gate's final rule, if it has one (called
+        before the policy is saved as a round's checkpoint)."""
+
     # -- thresholds
     def crosses(self, score: float) -> bool:
-        """score > threshold, with --gate.target_rate's calibration in round 0."""
-        if self.config.target_rate is not None and self.round_index == 0:
-            self._rate_scores.append(float(score))
-            if len(self._rate_scores) >= 10:  # a quantile of fewer means little: no asking yet
-                self.threshold = float(np.quantile(self._rate_scores, 1.0 - self.config.target_rate))
         return self.threshold is not None and score > self.threshold
+
+    def steer_rate(self, robot_labelled: bool) -> None:
+        """--gate.target_rate, round 0: move the threshold so that the share of steps the robot
+        has labelled (its switches included) tracks target_rate: up after a robot label, down
+        otherwise (multiplicative: the scores are positive). Kept from round 1 on."""
+        if self.threshold is not None:
+            self.threshold *= math.exp(
+                RATE_STEP * ((1.0 if robot_labelled else 0.0) - self.config.target_rate)
+            )
 
     # -- persistence (the loop saves after every episode and restores on --resume)
     def state(self) -> dict[str, Any]:
@@ -273,12 +304,11 @@ class Gate(abc.ABC):
         return {"threshold": self.threshold, "extra_forward_passes": self.extra_forward_passes}
 
     def arrays(self) -> dict[str, np.ndarray]:
-        return {"rate_scores": np.asarray(self._rate_scores, dtype=np.float64)}
+        return {}
 
     def load_state(self, state: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
         self.threshold = state.get("threshold")
         self.extra_forward_passes = int(state.get("extra_forward_passes", 0))
-        self._rate_scores = arrays["rate_scores"].tolist()
 
     def save(self, directory: Path) -> None:
         directory.mkdir(parents=True, exist_ok=True)
@@ -308,6 +338,9 @@ class FixedGate(Gate):
     def query_probability(self, ctx: StepContext) -> float:
         return self.p_r
 
+    def steer_rate(self, robot_labelled: bool) -> None:
+        """random asks with p_r = target_rate exactly: nothing to steer."""
+
 
 class ConformalGate(Gate):
     """ConformalDAgger (see ConformalGateConfig); its threshold is tau, on u_t."""
@@ -315,27 +348,26 @@ class ConformalGate(Gate):
     config: ConformalGateConfig
 
     def prepare(self, setup: GateSetup) -> None:
-        ask = setup.policy.config.conformal.ask
+        """tau, once: --gate.tau, else tau_scale x the warm-start u_t, else the checkpoint's own
+        ask.tau (--gate.target_rate then steers it through round 0)."""
         cfg = self.config
+        u0 = setup.policy.intervals.uncertainty_at(0, setup.policy.config.conformal.uncertainty)
         if cfg.tau is not None:
             self.threshold = float(cfg.tau)
-        elif cfg.target_rate is not None:
-            self.threshold = None  # set during round 0
-        elif cfg.tau_scale is not None:
-            u0 = setup.policy.intervals.uncertainty_at(0, setup.policy.config.conformal.uncertainty)
-            if not u0 > 0:
-                raise ValueError(
-                    f"gate.tau_scale={cfg.tau_scale} sets tau relative to the warm-started interval width, but the "
-                    f"policy has none (u_t = {u0}: no split-conformal calibration). Keep --policy.calibration_demos > 0 "
-                    "for a fresh base, wrap a checkpoint with `lerobot-conformal-wrap --calibration.repo_id=...`, or "
-                    "give the threshold directly: --gate.tau=<width>"
-                )
+        elif cfg.tau_scale is not None and u0 > 0:
             self.threshold = float(cfg.tau_scale * u0)
             logger.info(
                 "tau = %.4f (gate.tau_scale %.2f x warm-start u_t %.4f)", self.threshold, cfg.tau_scale, u0
             )
+        elif cfg.scales_warm_start:
+            raise ValueError(
+                f"gate.tau_scale={cfg.tau_scale} sets tau relative to the warm-started interval width, but the "
+                f"policy has none (u_t = {u0}: no split-conformal calibration). Keep --policy.calibration_demos > 0 "
+                "for a fresh base, wrap a checkpoint with `lerobot-conformal-wrap --calibration.repo_id=...`, or "
+                "give the threshold directly: --gate.tau=<width>"
+            )
         else:
-            self.threshold = float(ask.tau)
+            self.threshold = float(setup.policy.config.conformal.ask.tau)
         self.write_rule(setup.policy)
 
     def write_rule(self, policy) -> None:
@@ -349,16 +381,12 @@ class ConformalGate(Gate):
         u = float(ctx.uncertainty)
         if self.config.rule == "hard":
             return 1.0 if self.crosses(u) else 0.0
-        self.crosses(u)  # keeps target_rate's calibration going
-        if self.threshold is None:
-            return 0.0
         z = (u - self.threshold) / self.config.beta
         return 1.0 / (1.0 + math.exp(-z)) if z > -700 else 0.0
 
 
 def gate_names() -> list[str]:
-    import lerobot_conformal.dagger.baselines  # noqa: F401  (registers the model-based gates)
-
+    """Every registered gate (the dagger package registers baselines.py's on import)."""
     return sorted(GateConfig.get_known_choices())
 
 

@@ -189,7 +189,9 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
     if cfg.viz != "none":
         from lerobot_conformal.viz import TubeLogger
 
-        viz = TubeLogger.from_config(cfg, policy, out, world=world)
+        viz = TubeLogger.from_config(
+            cfg, policy, out, world, gate.threshold if cfg.gate.type == "conformal" else None
+        )
     episode = EpisodeContext(policy, pre, post, world, env, expert, gate, cfg, viz)
     interrupted = False
     try:
@@ -233,6 +235,7 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
                         state.heldout.setdefault(str(r), []).append(index)
                 summary = result.summary(r)
                 run.append_episode(summary)
+                gate.write_rule(episode.policy)
                 run.save_policy(episode.policy, pre, post, out / "live")
                 gate.save(run.gate_dir)
                 state.live = str(out / "live")
@@ -263,6 +266,7 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
                 )
                 gate.refit(run.gate_setup(state, policy, pre, round_index=r, episode_weights=weights))
                 gate.save(run.gate_dir)
+            gate.write_rule(policy)  # the threshold as used (--gate.target_rate: as calibrated)
             round_checkpoint = run.save_policy(policy, pre, post, out / "checkpoints" / f"round_{r:02d}")
             # The round is done once state.json says so; until then a resume redoes the
             # fine-tune from live/ (the policy as deployed), from then on it deploys this.

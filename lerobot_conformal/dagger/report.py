@@ -8,6 +8,8 @@ from typing import Any
 
 import numpy as np
 
+from lerobot_conformal.recording import QuerySource
+
 
 def round_metrics(episodes: list[dict], rounds: int) -> list[dict[str, Any]]:
     """One object per round with at least the fields the issue names; step-weighted means."""
@@ -194,13 +196,13 @@ def plot_report(episodes: list[dict], rounds: list[dict], report: dict, path: Pa
 
     fig, (ax_u, ax_q, ax_r) = plt.subplots(3, 1, figsize=(10, 9))
     offset, shift_step = 0, None
-    colors = {0: "tab:gray", 1: "tab:red", 2: "tab:blue"}
+    colors = {QuerySource.NONE: "tab:gray", QuerySource.ROBOT: "tab:red", QuerySource.HUMAN: "tab:blue"}
     for e in episodes:
         u = np.array(e["uncertainty"])
         t = offset + np.arange(len(u))
         ax_u.plot(t, u, lw=0.8, color="tab:purple")
         src = np.array(e["sources"])
-        for s in (1, 2):
+        for s in (QuerySource.ROBOT, QuerySource.HUMAN):
             mask = src == s
             ax_u.plot(t[mask], u[mask], ".", ms=2, color=colors[s])
         if shift_step is None and report["shift_round"] is not None and e["round"] >= report["shift_round"]:

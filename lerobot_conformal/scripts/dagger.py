@@ -1,12 +1,13 @@
 """lerobot-conformal-dagger: deploy, ask when unsure, record the corrections, fine-tune, repeat.
 
-With no arguments it runs the embedded default: conformal_reach, 50 demos of the expert's
-first strategy ("left"), a small ACT trained on them and wrapped with IQT intervals
-(split-conformal warm start on 10 held-out demos), then 6 rounds of 10 episodes with the
+With no arguments it runs the embedded default: conformal_reach, 200 DART-noised demos of the
+expert's first strategy ("left"), a small ACT trained on them and wrapped with IQT intervals
+(split-conformal warm start on 10 held-out demos), then 6 rounds of 20 episodes with the
 expert switching to "right" from round 2, fine-tuning between rounds.
 
     lerobot-conformal-dagger                                  # the default
     lerobot-conformal-dagger --config_path=configs/reach_diffusion.yaml
+    lerobot-conformal-dagger --gate.type=thrifty              # a baseline gate, same everything else
     lerobot-conformal-dagger --policy.path=<checkpoint> --gate.type=human --gate.p_h=0.1
     lerobot-conformal-dagger --output_dir=outputs/dagger --resume=true   # after a Ctrl-C
 """
@@ -16,11 +17,17 @@ import sys
 
 import draccus
 
-from lerobot_conformal.dagger.config import DaggerConfig
+from lerobot_conformal.dagger.config import DaggerConfig, retarget_gate
+
+
+def main() -> None:
+    # A config file written for one gate still runs with --gate.type=<another>.
+    sys.argv[1:] = retarget_gate(sys.argv[1:])
+    run()
 
 
 @draccus.wrap()
-def main(cfg: DaggerConfig) -> None:
+def run(cfg: DaggerConfig) -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     import datasets
 

@@ -7,14 +7,14 @@
 Each demo is one episode (observation.state, observation.environment_state, optional camera
 video, action, task). Failed expert episodes are dropped unless --keep_failures=true; the
 seeds of the kept ones are consecutive from --seed, skipping failures.
-The work is done by lerobot_conformal.envs.demos.record_demos.
+The work is done by lerobot_conformal.demos.record_demos.
 """
 
 import logging
 
 import draccus
 
-from lerobot_conformal.envs.demos import DemosConfig, record_demos
+from lerobot_conformal.demos import DemosConfig, record_demos
 
 
 @draccus.wrap()

@@ -8,7 +8,6 @@ import draccus
 import numpy as np
 import pytest
 import torch
-from conftest import small_config
 from safetensors.torch import load_file
 
 from lerobot_conformal.dagger.config import DaggerConfig, ExpertShift
@@ -44,7 +43,7 @@ def test_interventions_are_exactly_the_labelled_steps_and_p_t_matches_the_gate(s
     u = np.asarray(frames["uncertainty"]).reshape(-1)
     p_r = np.asarray(frames["robot_query_probability"]).reshape(-1)
     p_t = np.asarray(frames["label_probability"]).reshape(-1)
-    np.testing.assert_array_equal(p_r, (u > cfg.conformal.ask.tau).astype(np.float32))  # the hard rule
+    np.testing.assert_array_equal(p_r, (u > cfg.gate.tau).astype(np.float32))  # the hard rule
     np.testing.assert_allclose(p_t, 1 - (1 - p_r) * (1 - cfg.gate.p_h), rtol=1e-6)
     # A robot query happens only where p_r = 1; a human one only where the robot did not ask.
     assert np.all(p_r[source == 1] == 1.0) and np.all(p_r[source == 2] == 0.0)
@@ -104,7 +103,7 @@ def test_fine_tuning_changes_weights_and_re_warm_starts_the_trackers(small_run):
     assert any(not torch.equal(initial[k], deployed[k]) for k in q_keys)
 
 
-def test_resume_after_an_interruption_inside_the_loop(tmp_path, monkeypatch):
+def test_resume_after_an_interruption_inside_the_loop(tmp_path, monkeypatch, small_config):
     from lerobot_conformal.dagger import loop
 
     cfg = small_config(tmp_path / "run", rounds=2, episodes_per_round=2)
@@ -143,7 +142,7 @@ def test_resume_after_an_interruption_inside_the_loop(tmp_path, monkeypatch):
     assert load_deployment(cfg).num_episodes == cfg.total_episodes
 
 
-def test_bad_settings_fail_before_anything_runs(tmp_path):
+def test_bad_settings_fail_before_anything_runs(tmp_path, small_config):
     with pytest.raises(ValueError, match="p_h"):
         ConformalGateConfig(p_h=1.5)
     with pytest.raises(ValueError, match="tau"):

@@ -198,9 +198,8 @@ def test_metrics_carry_autonomy_and_per_group_coverage(small_run):
     assert "Autonomous" in (cfg.output_dir / "report.md").read_text()
 
 
-def test_weighted_training_fits_the_heavier_episode_better(tmp_path, synthetic_dataset):
+def test_weighted_training_fits_the_heavier_episode_better(tmp_path, synthetic_dataset, tiny_act_config):
     """Training with all weight on one episode fits it better than uniform weights do."""
-    from conftest import tiny_act_config
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.act.modeling_act import ACTPolicy
     from lerobot.policies.factory import make_pre_post_processors
@@ -289,10 +288,9 @@ def test_set_q_with_a_window_scale_restarts_the_step_scale():
     assert q[1] - after[1] == pytest.approx(0.1 * 100.0 * 0.1)  # the other kept its window
 
 
-def test_runs_with_a_cache_dir_share_one_base(tmp_path, monkeypatch):
+def test_runs_with_a_cache_dir_share_one_base(tmp_path, monkeypatch, small_config):
     """The second run with the same base settings trains nothing and starts from the very
     same weights; a different base setting gets its own entry."""
-    from conftest import small_config
     from safetensors.torch import load_file
 
     from lerobot_conformal.dagger import loop

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from lerobot_conformal.envs.demos import DemosConfig, record_demos
+from lerobot_conformal.demos import DemosConfig, record_demos
 from lerobot_conformal.envs.reach import ConformalReachEnv
 from lerobot_conformal.envs.shifts import ShiftSchedule
 from lerobot_conformal.envs.worlds import get_world
@@ -174,8 +174,7 @@ def test_demos_dataset_reloads_with_the_right_features(tmp_path, images):
         assert tuple(frame["observation.images.overview"].shape) == (3, 96, 96)
 
 
-def test_tiny_act_trained_on_reach_demos_succeeds_sometimes_under_lerobot_eval(tmp_path):
-    from conftest import tiny_act_config
+def test_tiny_act_trained_on_reach_demos_succeeds_sometimes_under_lerobot_eval(tmp_path, tiny_act_config):
 
     from lerobot_conformal.training import train_policy
 

@@ -25,7 +25,7 @@ TINY_BASES = {
 @pytest.fixture(scope="module")
 def reach_demos(tmp_path_factory):
     """A few conformal_reach expert demos (state only), as lerobot-conformal-demos writes them."""
-    from lerobot_conformal.envs.demos import DemosConfig, record_demos
+    from lerobot_conformal.demos import DemosConfig, record_demos
     from lerobot_conformal.recording import DatasetTarget
 
     root = tmp_path_factory.mktemp("reach") / "demos"

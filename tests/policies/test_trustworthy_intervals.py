@@ -7,7 +7,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import tiny_act_config
 
 from lerobot_conformal.intervals import ChunkIntervals, ScoreGroup
 from lerobot_conformal.policies.conformal import ConformalConfig, ConformalSettings
@@ -44,7 +43,7 @@ def test_a_finite_label_whose_update_would_overflow_q_is_refused():
     assert np.isfinite(intervals.signed.q).all()
 
 
-def test_a_horizon_shorter_than_the_executed_steps_is_refused():
+def test_a_horizon_shorter_than_the_executed_steps_is_refused(tiny_act_config):
     base = tiny_act_config(chunk_size=5, n_action_steps=5)
     base.input_features, base.output_features = {}, {}
     with pytest.raises(ValueError, match="n_action_steps=5.*conformal.horizon >= 5"):
@@ -52,7 +51,7 @@ def test_a_horizon_shorter_than_the_executed_steps_is_refused():
     ConformalConfig.from_base(base, conformal=ConformalSettings(horizon=5))  # enough
 
 
-def test_act_temporal_ensembling_is_refused():
+def test_act_temporal_ensembling_is_refused(tiny_act_config):
     base = tiny_act_config(chunk_size=5, n_action_steps=1, temporal_ensemble_coeff=0.01)
     with pytest.raises(ValueError, match="temporal_ensemble_coeff"):
         ConformalConfig.from_base(base)
