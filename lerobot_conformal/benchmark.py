@@ -21,7 +21,7 @@ import shutil
 import subprocess
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -278,7 +278,9 @@ def run_grid(cfg: BenchConfig, progress: bool = True) -> dict:
     log = cfg.output_dir / "bench_log.jsonl"
     with ThreadPoolExecutor(max_workers=cfg.workers) as pool:
         try:
-            for name, seconds, error in pool.map(run_cell_process, jobs):
+            futures = [pool.submit(run_cell_process, job) for job in jobs]
+            for future in as_completed(futures):  # record each run as soon as it is done
+                name, seconds, error = future.result()
                 with log.open("a") as f:
                     f.write(json.dumps({"cell": name, "seconds": round(seconds, 1), "error": error}) + "\n")
                 if error:
@@ -287,6 +289,7 @@ def run_grid(cfg: BenchConfig, progress: bool = True) -> dict:
                 bar.update(1)
                 bar.set_postfix(last=f"{seconds / 60:.1f} min", failed=len(failed))
         finally:
+            pool.shutdown(wait=False, cancel_futures=True)  # a Ctrl-C does not start the queued runs
             bar.close()
     return {"done": write_records(cfg, cells), "failed": failed, "records": str(cfg.records)}
 

@@ -8,6 +8,10 @@ intervals, ...).
 
 from __future__ import annotations
 
+import json
+import logging
+import os
+import time
 from dataclasses import dataclass
 from enum import IntEnum
 from pathlib import Path
@@ -24,6 +28,8 @@ from lerobot_conformal.lerobot_compat import patch_length_one_episode_stats
 # Every dataset our tools write (created or resumed) goes through lerobot's writer, which
 # needs this fix for 1-frame episodes (see lerobot_compat.py): patch it once, here.
 patch_length_one_episode_stats()
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -200,3 +206,78 @@ def copy_demos(source_repo_id: str, source_root: Path, episodes: list[int], data
         dataset.save_episode()
         copied += 1
     return copied
+
+
+# ------------------------------------------------------------------ durability
+class EpisodeJournal:
+    """Every finished deployment episode's frames, one file each, written atomically right
+    after the episode is saved. LeRobot v3 writes a dataset's parquet footers and episode
+    metadata only at finalize, so a killed process (SIGKILL, OOM, power cut) leaves the
+    dataset unreadable; the journal is what a resume rebuilds it from."""
+
+    def __init__(self, directory: Path) -> None:
+        self.directory = Path(directory)
+
+    def path(self, index: int) -> Path:
+        return self.directory / f"episode_{index:06d}.pkl"
+
+    def write(self, index: int, frames: list[dict]) -> None:
+        import pickle
+
+        self.directory.mkdir(parents=True, exist_ok=True)
+        tmp = self.path(index).with_suffix(".tmp")
+        with open(tmp, "wb") as f:
+            pickle.dump(frames, f, protocol=pickle.HIGHEST_PROTOCOL)
+            f.flush()
+            os.fsync(f.fileno())
+        tmp.replace(self.path(index))
+
+    def read(self, index: int) -> list[dict]:
+        import pickle
+
+        with open(self.path(index), "rb") as f:
+            return pickle.load(f)
+
+    def indices(self) -> list[int]:
+        return sorted(int(p.stem.split("_")[1]) for p in self.directory.glob("episode_*.pkl"))
+
+
+def dataset_is_intact(root: Path, episodes: int) -> bool:
+    """Whether the local dataset at `root` holds exactly `episodes` complete episodes, read
+    from its own files only (never the Hub): info, every metadata and data parquet readable
+    (footers written), the episode count and every video file present."""
+    import pyarrow.parquet as pq
+
+    root = Path(root)
+    try:
+        info = json.loads((root / "meta" / "info.json").read_text())
+        meta_files = sorted((root / "meta" / "episodes").rglob("*.parquet"))
+        rows = sum(pq.read_metadata(p).num_rows for p in meta_files)
+        data_rows = sum(pq.read_metadata(p).num_rows for p in (root / "data").rglob("*.parquet"))
+    except (OSError, ValueError, KeyError) as error:  # missing files, no footer, bad json
+        logger.warning("dataset %s is not intact: %s", root, error)
+        return False
+    if rows != episodes or info.get("total_episodes") != episodes or data_rows != info.get("total_frames"):
+        logger.warning(
+            "dataset %s holds %d episodes (info: %s), expected %d",
+            root,
+            rows,
+            info.get("total_episodes"),
+            episodes,
+        )
+        return False
+    videos = [k for k, f in info.get("features", {}).items() if f.get("dtype") == "video"]
+    if videos and episodes and not any((root / "videos").rglob("*.mp4")):
+        return False
+    return True
+
+
+def set_aside(root: Path) -> Path:
+    """Move a broken dataset out of the way (kept beside, never deleted)."""
+    root = Path(root)
+    aside = root.with_name(f"{root.name}.broken-{time.strftime('%Y%m%d-%H%M%S')}")
+    root.rename(aside)
+    logger.warning(
+        "moved the unreadable dataset %s to %s; rebuilding it from the episode journal", root, aside
+    )
+    return aside

@@ -18,8 +18,10 @@ episode; --resume=true continues.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import logging
+import os
 import shutil
 from pathlib import Path
 
@@ -43,13 +45,16 @@ from lerobot_conformal.dagger.state import RunState
 from lerobot_conformal.envs.worlds import get_world
 from lerobot_conformal.recording import (
     DatasetTarget,
+    EpisodeJournal,
     base_frame,
     copy_demos,
+    dataset_is_intact,
     deployment_features,
     image_shape_of,
     intervened_segments,
     open_dataset,
     push,
+    set_aside,
 )  # fmt: skip
 from lerobot_conformal.training import train_policy
 
@@ -67,6 +72,7 @@ class Run:
         self.state_path = self.out / "state.json"
         self.episodes_path = self.out / "episodes.jsonl"
         self.gate_dir = self.out / "gate"
+        self.journal = EpisodeJournal(self.out / "journal")
         self.deploy_target = DatasetTarget(
             repo_id=cfg.dataset.repo_id, root=cfg.dataset.root or str(self.out / "dataset"),
             push_to_hub=cfg.dataset.push_to_hub, private=cfg.dataset.private, tags=cfg.dataset.tags,
@@ -86,6 +92,32 @@ class Run:
     def append_episode(self, summary: dict) -> None:
         with self.episodes_path.open("a") as f:
             f.write(json.dumps(summary) + "\n")
+
+    def commit(self, state: RunState, policy, preprocessor, postprocessor, gate: Gate, stamp: str,
+               live: Path | None = None) -> None:  # fmt: skip
+        """Save the policy (unless `live` is already saved) and the gate under a new `stamp`,
+        then state.json, which is the commit: a process killed at any moment leaves
+        state.json naming a complete policy and gate state, never a half-written one. Older
+        stamps are pruned once state.json no longer names them."""
+        if live is None:
+            live = self.save_policy(policy, preprocessor, postprocessor, self.out / "live" / stamp)
+        gate_state = self.gate_dir / "state" / stamp
+        gate.save(gate_state)
+        state.live, state.gate_state = str(live), str(gate_state)
+        state.save(self.state_path)
+        for folder, keep in ((self.out / "live", live), (self.gate_dir / "state", gate_state)):
+            for old in folder.glob("*") if folder.exists() else []:
+                if old != Path(keep) and not old.name.endswith(".tmp"):
+                    shutil.rmtree(old, ignore_errors=True)
+
+    def truncate_episodes(self, next_episode: int) -> None:
+        """episodes.jsonl keeps the episodes state.json counts (a killed run may have written
+        one more line before its commit)."""
+        kept = [e for e in self.episode_summaries() if e["episode"] < next_episode]
+        kept = list({e["episode"]: e for e in kept}.values())
+        tmp = self.episodes_path.with_suffix(".tmp")
+        tmp.write_text("".join(json.dumps(e) + "\n" for e in kept))
+        tmp.replace(self.episodes_path)
 
     def save_policy(self, policy, preprocessor, postprocessor, path: Path) -> Path:
         tmp = path.with_name(path.name + ".tmp")
@@ -113,6 +145,38 @@ class Run:
         )  # fmt: skip
 
 
+class OutputLock:
+    """One run writes an output directory at a time (a file lock beside it, released when the
+    process ends, however it ends)."""
+
+    def __init__(self, out: Path) -> None:
+        self.path = Path(out).parent / f".{Path(out).name}.lock"
+        self.handle = None
+
+    def __enter__(self) -> OutputLock:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.handle = open(self.path, "a+")
+        try:
+            fcntl.flock(self.handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self.handle.seek(0)
+            owner = self.handle.read().strip() or "unknown"
+            self.handle.close()
+            raise RuntimeError(
+                f"another run (pid {owner}) is writing {self.path.parent / self.path.name[1:-5]}; wait for it "
+                "or choose another --output_dir"
+            ) from None
+        self.handle.seek(0)
+        self.handle.truncate()
+        self.handle.write(str(os.getpid()))
+        self.handle.flush()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        fcntl.flock(self.handle, fcntl.LOCK_UN)
+        self.handle.close()
+
+
 def start_run(run: Run) -> tuple[RunState, tuple, Gate]:
     """A new run: the initial policy, its gate prepared, state.json written."""
     cfg, out = run.cfg, run.out
@@ -128,14 +192,10 @@ def start_run(run: Run) -> tuple[RunState, tuple, Gate]:
     demos = None
     if initial.demos_repo_id is not None:
         demos = [initial.demos_repo_id, str(initial.demos_root), initial.train_episodes]
-    state = RunState(
-        cfg.world, cfg.gate.type, str(out / "live"), demos=demos, heldout_demos=initial.heldout_episodes
-    )
+    state = RunState(cfg.world, cfg.gate.type, "", demos=demos, heldout_demos=initial.heldout_episodes)
     gate = make_gate(cfg.gate)
     gate.prepare(run.gate_setup(state, policy, pre, base_config=initial.base_config, cache=initial.cache))
-    gate.save(run.gate_dir)
-    run.save_policy(policy, pre, post, out / "live")  # with the gate's ask rule written in
-    state.save(run.state_path)
+    run.commit(state, policy, pre, post, gate, "start")  # the policy with the gate's ask rule written in
     return state, (policy, pre, post), gate
 
 
@@ -151,12 +211,18 @@ def resume_run(run: Run) -> tuple[RunState, tuple, Gate]:
             f"the run in {run.out} uses gate {state.gate!r}, not {cfg.gate.type!r}: pass --gate.type={state.gate}"
         )
     gate = make_gate(cfg.gate)
-    gate.load(run.gate_dir)
+    gate.load(Path(state.gate_state))
+    run.truncate_episodes(state.next_episode)
     return state, load_policy(Path(state.live), cfg.policy.device), gate
 
 
 def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
     """Run (or resume) every round; returns the report dict (also written to metrics.json)."""
+    with OutputLock(cfg.output_dir):
+        return _run_dagger(cfg, progress)
+
+
+def _run_dagger(cfg: DaggerConfig, progress: bool) -> dict:
     run = Run(cfg)
     out = run.out
     state, (policy, pre, post), gate = resume_run(run) if cfg.resume else start_run(run)
@@ -164,16 +230,8 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
     env = world.make_env(cfg.images)
     expert = world.make_expert(cfg.shift.before)
     image_shape = image_shape_of(world, env, cfg.images, 0)
-    deploy = open_dataset(
-        world, run.deploy_target, cfg.images, image_shape, deployment_features(world.action_dim), cfg.resume
-    )
+    deploy, train = open_run_datasets(run, state, image_shape)
     train_target = run.train_target
-    train_exists = train_target.resolved_root().exists()
-    train = open_dataset(world, train_target, cfg.images, image_shape, None, cfg.resume)
-    if not train_exists and state.demos:
-        repo, root, episodes = state.demos
-        state.train_rounds = [-1] * copy_demos(repo, Path(root), episodes, train)
-        state.save(run.state_path)
     evaluator = AutonomyEvaluator(world, env, cfg.eval_episodes, cfg.seed, cfg.images)
 
     def evaluate_autonomy(round_index: int, policy, pre, post) -> None:
@@ -233,14 +291,12 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
                     state.record_train_episode(index, r)
                     if held_out:
                         state.heldout.setdefault(str(r), []).append(index)
+                run.journal.write(k, result.frames)  # durable from here on, whatever kills us
                 summary = result.summary(r)
                 run.append_episode(summary)
                 gate.write_rule(episode.policy)
-                run.save_policy(episode.policy, pre, post, out / "live")
-                gate.save(run.gate_dir)
-                state.live = str(out / "live")
                 state.next_episode = k + 1
-                state.save(run.state_path)
+                run.commit(state, episode.policy, pre, post, gate, f"episode_{k + 1:06d}")
                 bar.set_postfix(
                     success=summary["success"],
                     labels=summary["labels"],
@@ -265,15 +321,13 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
                     policy, pre, train_target, state.heldout.get(str(r), []), r, cfg
                 )
                 gate.refit(run.gate_setup(state, policy, pre, round_index=r, episode_weights=weights))
-                gate.save(run.gate_dir)
             gate.write_rule(policy)  # the threshold as used (--gate.target_rate: as calibrated)
             round_checkpoint = run.save_policy(policy, pre, post, out / "checkpoints" / f"round_{r:02d}")
             # The round is done once state.json says so; until then a resume redoes the
             # fine-tune from live/ (the policy as deployed), from then on it deploys this.
             state.checkpoints[str(r)] = str(round_checkpoint)
             state.finetuned_rounds.append(r)
-            state.live = str(round_checkpoint)
-            state.save(run.state_path)
+            run.commit(state, policy, pre, post, gate, f"after_round_{r:02d}", live=round_checkpoint)
             episode.policy, episode.preprocessor, episode.postprocessor = policy, pre, post
             evaluate_autonomy(r + 1, policy, pre, post)
             train = open_dataset(world, train_target, cfg.images, image_shape, None, resume=True)
@@ -290,6 +344,68 @@ def run_dagger(cfg: DaggerConfig, progress: bool = True) -> dict:
         report = write_report(run, cfg, interrupted=interrupted)
     push(deploy, run.deploy_target)
     return report
+
+
+def open_run_datasets(run: Run, state: RunState, image_shape) -> tuple:
+    """The deployment and training datasets, as state.json counts them. A new run creates them
+    (the training data starts with the base demos); a resumed one keeps each that is intact
+    and rebuilds one that is not (a killed process leaves LeRobot's open parquet files without
+    footers) from the episode journal, the demos and the same deterministic bookkeeping, after
+    setting the broken one aside."""
+    cfg, world = run.cfg, run.world
+    done = [k for k in run.journal.indices() if k < state.next_episode]
+    if len(done) != state.next_episode:
+        raise RuntimeError(
+            f"the episode journal in {run.journal.directory} has {len(done)} of the {state.next_episode} finished "
+            "episodes state.json counts: the run cannot be resumed faithfully; start a new --output_dir"
+        )
+    summaries = {e["episode"]: e for e in run.episode_summaries()}
+    recorded = [k for k in done if cfg.record == "all" or summaries.get(k, {}).get("labels", 1) > 0]
+    deploy_root, train_root = run.deploy_target.resolved_root(), run.train_target.resolved_root()
+    extra = deployment_features(world.action_dim)
+    if cfg.resume and deploy_root.exists() and dataset_is_intact(deploy_root, len(recorded)):
+        deploy = open_dataset(world, run.deploy_target, cfg.images, image_shape, extra, resume=True)
+    else:
+        if (
+            deploy_root.exists() and cfg.resume
+        ):  # a new run never moves an existing dataset: create refuses it
+            set_aside(deploy_root)
+        deploy = open_dataset(world, run.deploy_target, cfg.images, image_shape, extra, resume=False)
+        for k in done:
+            segments = intervened_segments(frames := run.journal.read(k))
+            frames = frames if cfg.record == "all" else [f for s in segments for f in s]
+            if frames:
+                for frame in frames:
+                    deploy.add_frame(dict(frame))
+                deploy.save_episode()
+    expected_train = len(state.train_rounds)
+    if (
+        cfg.resume
+        and expected_train
+        and train_root.exists()
+        and dataset_is_intact(train_root, expected_train)
+    ):
+        return deploy, open_dataset(world, run.train_target, cfg.images, image_shape, None, resume=True)
+    if train_root.exists() and cfg.resume:
+        set_aside(train_root)
+    train = open_dataset(world, run.train_target, cfg.images, image_shape, None, resume=False)
+    rounds = []
+    if state.demos:
+        repo, root, episodes = state.demos
+        rounds = [-1] * copy_demos(repo, Path(root), episodes, train)
+    for k in done:
+        for segment in intervened_segments(run.journal.read(k)):
+            for frame in segment:
+                train.add_frame(base_frame(frame))
+            train.save_episode()
+            rounds.append(k // cfg.episodes_per_round)
+    if state.train_rounds and rounds != state.train_rounds:
+        raise RuntimeError(
+            f"rebuilding {train_root} gave other episodes than state.json records: cannot resume"
+        )
+    state.train_rounds = rounds
+    state.save(run.state_path)
+    return deploy, train
 
 
 def recalibrate_after_finetune(policy, preprocessor, train_target: DatasetTarget, heldout: list[int], round_index: int,

@@ -91,8 +91,11 @@ def _threshold_text(report: dict, cfg) -> str:
 
 
 def gate_threshold(run) -> float | None:
-    path = run.gate_dir / "gate_state.json"
-    return json.loads(path.read_text()).get("threshold") if path.exists() else None
+    if not run.state_path.exists():
+        return None
+    saved = json.loads(run.state_path.read_text()).get("gate_state")
+    path = Path(saved) / "gate_state.json" if saved else None
+    return json.loads(path.read_text()).get("threshold") if path is not None and path.exists() else None
 
 
 def write_report(run, cfg, interrupted: bool = False) -> dict:

@@ -11,7 +11,8 @@ from pathlib import Path
 class RunState:
     config_world: str
     gate: str  # the gate's NAME (a resumed run must use the same)
-    live: str  # the checkpoint deployed next: live/ during a round, the round's after its fine-tune
+    live: str  # the checkpoint deployed next: live/<stamp> during a round, the round's after its fine-tune
+    gate_state: str | None = None  # the gate's saved state that goes with it (gate/state/<stamp>)
     next_episode: int = 0
     finetuned_rounds: list[int] = field(default_factory=list)
     checkpoints: dict[str, str] = field(default_factory=dict)  # round -> its fine-tuned checkpoint

@@ -16,10 +16,15 @@ import sys
 import draccus
 
 from lerobot_conformal.benchmark import BenchConfig, run_grid, select
+from lerobot_conformal.scripts._cli import run_readably
+
+
+def main() -> None:
+    run_readably(run)
 
 
 @draccus.wrap()
-def main(cfg: BenchConfig) -> None:
+def run(cfg: BenchConfig) -> None:
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(message)s")
     cells = select(cfg)
     if cfg.dry_run:

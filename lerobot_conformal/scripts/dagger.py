@@ -18,12 +18,13 @@ import sys
 import draccus
 
 from lerobot_conformal.dagger.config import DaggerConfig, retarget_gate
+from lerobot_conformal.scripts._cli import run_readably
 
 
 def main() -> None:
     # A config file written for one gate still runs with --gate.type=<another>.
     sys.argv[1:] = retarget_gate(sys.argv[1:])
-    run()
+    run_readably(run)
 
 
 @draccus.wrap()

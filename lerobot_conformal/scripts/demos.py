@@ -15,10 +15,15 @@ import logging
 import draccus
 
 from lerobot_conformal.demos import DemosConfig, record_demos
+from lerobot_conformal.scripts._cli import run_readably
+
+
+def main() -> None:
+    run_readably(run)
 
 
 @draccus.wrap()
-def main(cfg: DemosConfig) -> None:
+def run(cfg: DemosConfig) -> None:
     logging.basicConfig(level=logging.INFO)
     import datasets
 

@@ -17,10 +17,15 @@ import draccus
 import numpy as np
 
 from lerobot_conformal.policies.conformal.wrapping import WrapConfig, wrap_checkpoint
+from lerobot_conformal.scripts._cli import run_readably
+
+
+def main() -> None:
+    run_readably(run)
 
 
 @draccus.wrap()
-def main(cfg: WrapConfig) -> None:
+def run(cfg: WrapConfig) -> None:
     logging.basicConfig(level=logging.INFO)
     output_dir, policy, q0 = wrap_checkpoint(cfg)
     print(f"wrote conformal checkpoint (base {policy.config.base_type}) to {output_dir}")

@@ -276,6 +276,12 @@ def test_a_switch_the_robot_asked_for_lasts_until_hand_back_capped_at_max_segmen
     assert list(sources[:7]) == [QuerySource.ROBOT] * 7 and (sources[7:] == QuerySource.NONE).all()
 
 
+def gate_state(out: Path) -> dict:
+    """The gate state the run's state.json commits to."""
+    saved = json.loads((out / "state.json").read_text())["gate_state"]
+    return json.loads((Path(saved) / "gate_state.json").read_text())
+
+
 def tiny_gate(name: str) -> GateConfig:
     """Each gate with models small enough for a test run."""
     kwargs = {
@@ -315,7 +321,7 @@ def test_every_gate_runs_end_to_end_and_labels_as_its_rule_says(name, tmp_path, 
         models = sorted(p.name for p in (cfg.output_dir / "gate").glob("models_*"))
         assert models == ["models_after_round_00", "models_after_round_01", "models_initial"]
     if name in ("ensemble", "thrifty"):  # members fine-tuned between rounds: their weights moved
-        state = json.loads((cfg.output_dir / "gate" / "gate_state.json").read_text())
+        state = gate_state(cfg.output_dir)
         assert all("members_after_round_01" in d for d in state["member_dirs"])
         for k in (1, 2):
             before = load_file(
@@ -357,8 +363,7 @@ def test_a_gate_with_trained_models_resumes_as_if_never_stopped(name, tmp_path, 
     assert [e["episode"] for e in resumed] == [0, 1, 2, 3]
     # the restored gate (models, thresholds, memory) decides exactly as the uninterrupted one
     assert [e["sources"] for e in resumed] == [e["sources"] for e in uninterrupted]
-    state = json.loads((cfg.output_dir / "gate" / "gate_state.json").read_text())
-    reference = json.loads((whole.output_dir / "gate" / "gate_state.json").read_text())
+    state, reference = gate_state(cfg.output_dir), gate_state(whole.output_dir)
     for key in ("threshold", "beta_h", "beta_r", "eps_h", "eps_r", "tau_safe", "episode_ends"):
         if key in reference:
             assert state[key] == pytest.approx(reference[key]), key

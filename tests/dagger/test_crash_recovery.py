@@ -1,0 +1,121 @@
+"""A run killed without warning (SIGKILL: no finally, no finalize) resumes with nothing lost
+or duplicated, and decides exactly as the run that was never killed."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+TESTS = Path(__file__).resolve().parents[1]
+
+# Where the killed process dies: (what is patched, after how many calls it calls os._exit).
+FAULTS = {
+    "mid_episode": "expert",  # five steps into the third deployment episode
+    "mid_finetune": "lerobot_conformal.dagger.loop.train_policy",  # the fine-tune after round 0
+    "mid_commit": "lerobot_conformal.dagger.gates.Gate.save",  # policy saved, gate state not, episode 2
+    "mid_finalize": "lerobot.datasets.lerobot_dataset.LeRobotDataset.finalize",  # the training data, round 0
+}
+
+DRIVER = textwrap.dedent(
+    """
+    import os, sys
+    sys.path.insert(0, {tests!r})
+    from conftest import make_small_config
+    from lerobot_conformal.dagger import loop
+
+    fault, out = sys.argv[1], sys.argv[2]
+    cfg = make_small_config(out)
+    die = lambda *a, **k: os._exit(137)
+
+    if fault == "mid_episode":
+        original = loop.run_episode
+        def run_episode(run, index, round_index=0):
+            if index == 2:
+                act, calls = run.expert.act, [0]
+                def act_then_die(obs):
+                    calls[0] += 1
+                    if calls[0] > 5:
+                        die()
+                    return act(obs)
+                run.expert.act = act_then_die
+            return original(run, index, round_index)
+        loop.run_episode = run_episode
+    elif fault == "mid_finetune":
+        loop.train_policy = die
+    elif fault == "mid_commit":
+        from lerobot_conformal.dagger.gates import Gate
+        original, calls = Gate.save, [0]
+        def save(self, directory):
+            calls[0] += 1
+            if calls[0] == 3:  # start, episode 1, then episode 2's commit
+                die()
+            return original(self, directory)
+        Gate.save = save
+    elif fault == "mid_finalize":
+        from pathlib import Path
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+        original = LeRobotDataset.finalize
+        def finalize(self):
+            if (Path(out) / "state.json").exists():  # not the demo recording's, before the run starts
+                die()
+            return original(self)
+        LeRobotDataset.finalize = finalize
+    loop.run_dagger(cfg, progress=False)
+    """
+)
+
+
+def kill_during(fault: str, out: Path) -> None:
+    driver = DRIVER.format(tests=str(TESTS))
+    done = subprocess.run(
+        [sys.executable, "-c", driver, fault, str(out)], capture_output=True, text=True, timeout=600
+    )
+    assert done.returncode == 137, done.stderr[-3000:]
+
+
+def episodes_of(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.parametrize(
+    "fault", ["mid_episode", "mid_finetune", pytest.param("mid_commit", marks=pytest.mark.slow),
+              pytest.param("mid_finalize", marks=pytest.mark.slow)],
+)  # fmt: skip
+def test_a_killed_run_resumes_with_nothing_lost_or_duplicated(fault, tmp_path, small_run, small_config):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_conformal.dagger.loop import run_dagger
+
+    out = tmp_path / "run"
+    kill_during(fault, out)
+    report = run_dagger(small_config(out, resume=True), progress=False)
+    assert report["complete"]
+    reference_cfg, _ = small_run  # the same run, never killed
+    resumed, reference = episodes_of(out), episodes_of(reference_cfg.output_dir)
+    assert [e["episode"] for e in resumed] == list(range(reference_cfg.total_episodes))
+    assert [e["sources"] for e in resumed] == [e["sources"] for e in reference]
+    deploy = LeRobotDataset("local/conformal_dagger", root=out / "dataset")
+    assert deploy.num_episodes == len(resumed) and len(deploy) == sum(e["steps"] for e in resumed)
+    state = json.loads((out / "state.json").read_text())
+    train = LeRobotDataset("local/conformal_dagger_train", root=out / "train_data")
+    assert train.num_episodes == len(state["train_rounds"])
+    reference_train = LeRobotDataset(
+        "local/conformal_dagger_train", root=reference_cfg.output_dir / "train_data"
+    )
+    assert len(train) == len(reference_train)
+
+
+def test_a_second_run_on_the_same_output_dir_is_refused_while_the_first_runs(tmp_path, small_config):
+    from lerobot_conformal.dagger.loop import OutputLock
+
+    with OutputLock(tmp_path / "run"):
+        with pytest.raises(RuntimeError, match="another run"):
+            with OutputLock(tmp_path / "run"):
+                pass
+    with OutputLock(tmp_path / "run"):  # released: free again
+        pass
