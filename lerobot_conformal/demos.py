@@ -5,6 +5,8 @@ video, action, task). Failed expert episodes are dropped unless keep_failures; t
 the kept ones are consecutive from `seed`, skipping failures.
 """
 
+import logging
+import shutil
 import time
 from dataclasses import dataclass, field
 
@@ -13,6 +15,8 @@ from tqdm import tqdm
 
 from lerobot_conformal.envs.worlds import get_world
 from lerobot_conformal.recording import DatasetTarget, create_dataset, image_shape_of, make_frame, push
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -55,7 +59,19 @@ def record_demos(cfg: DemosConfig, progress: bool = True) -> dict:
     noise_scale[list(world.motion_dims)] = cfg.noise
     env = world.make_env(cfg.images)
     start = time.perf_counter()
-    dataset = create_dataset(world, cfg.dataset, cfg.images, image_shape_of(world, env, cfg.images, cfg.seed))
+    # Recorded under <root>.partial and moved to <root> once finalized: a killed recorder leaves
+    # no unreadable dataset at <root> (LeRobot writes parquet footers only at finalize).
+    root = cfg.dataset.resolved_root()
+    if root.exists():
+        raise FileExistsError(
+            f"dataset root {root} already exists; choose another --dataset.root or remove it"
+        )
+    partial = root.with_name(root.name + ".partial")
+    if partial.exists():
+        logger.warning("removing %s, left by a recorder that did not finish", partial)
+        shutil.rmtree(partial)
+    target = DatasetTarget(**{**vars(cfg.dataset), "root": str(partial)})
+    dataset = create_dataset(world, target, cfg.images, image_shape_of(world, env, cfg.images, cfg.seed))
     kept, attempts, successes = 0, 0, 0
     bar = tqdm(
         total=cfg.episodes, desc=f"demos {world.name}/{expert.strategy}", unit="ep", disable=not progress
@@ -94,7 +110,11 @@ def record_demos(cfg: DemosConfig, progress: bool = True) -> dict:
         bar.close()
         dataset.finalize()  # also when interrupted: what was saved stays readable
         env.close()
-    push(dataset, cfg.dataset)
+        partial.rename(root)
+    if cfg.dataset.push_to_hub:  # from where it now lives
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        push(LeRobotDataset(cfg.dataset.repo_id, root=root, video_backend="pyav"), cfg.dataset)
     return {
         "root": str(cfg.dataset.resolved_root()),
         "episodes": kept,

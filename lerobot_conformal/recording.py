@@ -105,9 +105,18 @@ def policy_batch(observation: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
     return batch
 
 
-def push(dataset: LeRobotDataset, target: DatasetTarget) -> None:
-    if target.push_to_hub:
+def push(dataset: LeRobotDataset, target: DatasetTarget, retry_hint: str = "") -> None:
+    """Push to the Hub when the target asks for it. A failed push changes nothing locally (the
+    dataset is finalized before); the error says so and how to retry."""
+    if not target.push_to_hub:
+        return
+    try:
         dataset.push_to_hub(tags=target.tags, private=target.private)
+    except Exception as error:
+        raise RuntimeError(
+            f"pushing {target.repo_id} to the Hub failed ({type(error).__name__}: {error}); the local dataset in "
+            f"{target.resolved_root()} is complete and unchanged. {retry_hint}"
+        ) from error
 
 
 def image_shape_of(world: World, env, images: bool, seed: int = 0) -> tuple[int, int, int] | None:

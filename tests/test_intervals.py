@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from lerobot_conformal.intervals import ChunkIntervals, ScoreGroup, UncertaintySpec, conformal_quantile
 
@@ -182,3 +184,45 @@ def test_uncertainty_from_quantiles_equals_uncertainty_of_the_interval():
         ):
             interval = ci.interval(chunk[offset:], offset=offset)
             assert ci.uncertainty_at(offset, spec) == pytest.approx(ci.uncertainty(interval, spec))
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    feedback=st.lists(
+        st.tuples(
+            st.sampled_from(["ok", "nan", "inf", "shape", "none"]),
+            st.floats(-1e6, 1e6),
+            st.one_of(st.floats(-0.5, 1.5), st.just(float("nan"))),
+        ),
+        min_size=1,
+        max_size=30,
+    )
+)
+def test_fuzzed_feedback_either_updates_finitely_or_raises_with_nothing_changed(feedback):
+    """Any label (NaN, inf, wrong shape, huge) and any p: observe() raises before changing
+    anything, or every tracker stays finite."""
+    groups = [ScoreGroup("position", [0, 1], "norm"), ScoreGroup("yaw", [2], "signed")]
+    intervals = ChunkIntervals(3, 4, groups, alpha=0.1, lr=0.05)
+    rng = np.random.default_rng(0)
+    for step, (kind, value, p) in enumerate(feedback):
+        intervals.record(step, rng.normal(size=(4, 3)))
+        label = {
+            "ok": np.full(3, np.clip(value, -1e3, 1e3)),
+            "nan": np.array([np.nan, 0.0, 0.0]),
+            "inf": np.array([np.inf, 0.0, 0.0]),
+            "shape": np.zeros(4),
+            "none": None,
+        }[kind]
+        before = {k: np.array(v, copy=True) for k, v in intervals.state_dict().items()}
+        try:
+            intervals.observe(step, label, p)
+        except ValueError:
+            after = intervals.state_dict()
+            assert all(np.array_equal(before[k], after[k], equal_nan=True) for k in before)
+            continue
+        assert kind in ("ok", "none") and 0 < p <= 1
+        assert all(
+            np.isfinite(np.asarray(v, dtype=float)).all()
+            for k, v in intervals.state_dict().items()
+            if k.endswith("q")
+        )

@@ -342,7 +342,7 @@ def _run_dagger(cfg: DaggerConfig, progress: bool) -> dict:
         if viz is not None:
             viz.close()
         report = write_report(run, cfg, interrupted=interrupted)
-    push(deploy, run.deploy_target)
+    push(deploy, run.deploy_target, f"Retry with the same command and --resume=true (output_dir {out}).")
     return report
 
 

@@ -119,3 +119,28 @@ def test_a_second_run_on_the_same_output_dir_is_refused_while_the_first_runs(tmp
                 pass
     with OutputLock(tmp_path / "run"):  # released: free again
         pass
+
+
+def test_a_failed_push_loses_nothing_and_resume_retries_it(tmp_path, small_config, monkeypatch):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_conformal.dagger.config import DeploymentDataset
+    from lerobot_conformal.dagger.loop import run_dagger
+
+    pushed = []
+
+    def offline(self, **kwargs):
+        raise ConnectionError("no network")
+
+    monkeypatch.setattr(LeRobotDataset, "push_to_hub", offline)
+    short = dict(rounds=1, episodes_per_round=2, eval_episodes=0)
+    cfg = small_config(tmp_path / "run", dataset=DeploymentDataset(push_to_hub=True), **short)
+    with pytest.raises(RuntimeError, match="is complete and unchanged"):
+        run_dagger(cfg, progress=False)
+    assert LeRobotDataset("local/conformal_dagger", root=cfg.output_dir / "dataset").num_episodes == 2
+    monkeypatch.setattr(
+        LeRobotDataset, "push_to_hub", lambda self, **kwargs: pushed.append(self.num_episodes)
+    )
+    resumed = small_config(tmp_path / "run", dataset=cfg.dataset, resume=True, **short)
+    assert run_dagger(resumed, progress=False)["complete"]
+    assert pushed == [2]  # the retry pushed the same, complete dataset
