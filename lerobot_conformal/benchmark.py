@@ -147,8 +147,10 @@ def cell_config(cell: Cell, tier: str, out: Path, cache: Path) -> DaggerConfig:
         policy = replace(policy, demos=8, calibration_demos=2, train_steps=60, chunk_size=5, dim_model=32)
         kwargs = dict(rounds=2, episodes_per_round=2, finetune_steps=5, eval_episodes=2, recalibration_every=2,
                       recalibration_min_pairs=1, batch_size=8)  # fmt: skip
-        if cell.gate in ("ensemble", "thrifty"):
+        if cell.gate == "ensemble":
             gate_kwargs.update(members=3, classifier_steps=50)
+        if cell.gate == "thrifty":
+            gate_kwargs.update(members=3)
         if cell.gate in ("safe", "lazy"):
             gate_kwargs.update(classifier_steps=50)
         if cell.gate == "thrifty":

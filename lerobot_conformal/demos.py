@@ -106,11 +106,19 @@ def record_demos(cfg: DemosConfig, progress: bool = True) -> dict:
                 bar.update(1)
             else:
                 dataset.clear_episode_buffer()
-    finally:
+    except BaseException:
+        # Interrupted or failed: what was saved stays readable, under <root>.partial only.
         bar.close()
-        dataset.finalize()  # also when interrupted: what was saved stays readable
+        dataset.finalize()
         env.close()
-        partial.rename(root)
+        logger.warning(
+            "demo recording stopped: the %d episodes saved are in %s (not moved to %s)", kept, partial, root
+        )
+        raise
+    bar.close()
+    dataset.finalize()
+    env.close()
+    partial.rename(root)  # complete: now it is the dataset
     if cfg.dataset.push_to_hub:  # from where it now lives
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 

@@ -230,18 +230,26 @@ class EpisodeJournal:
     def path(self, index: int) -> Path:
         return self.directory / f"episode_{index:06d}.pkl"
 
-    def write(self, index: int, frames: list[dict]) -> None:
+    def write(self, index: int, frames: list[dict], summary: dict | None = None) -> None:
         import pickle
 
         self.directory.mkdir(parents=True, exist_ok=True)
         tmp = self.path(index).with_suffix(".tmp")
         with open(tmp, "wb") as f:
-            pickle.dump(frames, f, protocol=pickle.HIGHEST_PROTOCOL)
+            pickle.dump({"frames": frames, "summary": summary}, f, protocol=pickle.HIGHEST_PROTOCOL)
             f.flush()
             os.fsync(f.fileno())
         tmp.replace(self.path(index))
 
     def read(self, index: int) -> list[dict]:
+        """The episode's frames."""
+        return self._load(index)["frames"]
+
+    def summary(self, index: int) -> dict | None:
+        """The episode's line of episodes.jsonl."""
+        return self._load(index)["summary"]
+
+    def _load(self, index: int) -> dict:
         import pickle
 
         with open(self.path(index), "rb") as f:
@@ -284,7 +292,7 @@ def dataset_is_intact(root: Path, episodes: int) -> bool:
 def set_aside(root: Path) -> Path:
     """Move a broken dataset out of the way (kept beside, never deleted)."""
     root = Path(root)
-    aside = root.with_name(f"{root.name}.broken-{time.strftime('%Y%m%d-%H%M%S')}")
+    aside = root.with_name(f"{root.name}.broken-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}")
     root.rename(aside)
     logger.warning(
         "moved the unreadable dataset %s to %s; rebuilding it from the episode journal", root, aside

@@ -82,6 +82,7 @@ class AutonomyEvaluator:
                 self.reference_path(reference, seed, layout)
             obs, _ = world.reset(env, seed, layout)
             policy.reset()
+            torch.manual_seed(seed)  # Diffusion's samples: the same evaluation whatever ran before
             path, info = [], {}
             for _ in range(world.max_steps):
                 observation = observation_frame(world, env, obs, self.images)

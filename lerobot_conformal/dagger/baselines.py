@@ -252,8 +252,8 @@ class Ensemble:
         self.load_members()
 
     def finetune(self, setup: GateSetup) -> None:
-        if self.refit_round >= setup.round_index:
-            return  # a resumed run redoing this round's fine-tune: the members already hold it
+        # (A resume that redoes a round's fine-tune loads the gate state committed before it,
+        # so the members start again from the round's deployed ones.)
         repo, root = setup.train_data
         total = _episode_count(repo, root)
         base = (

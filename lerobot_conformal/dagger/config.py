@@ -167,7 +167,7 @@ class DaggerConfig:
             raise ValueError(f"viz must be one of none, save, spawn, connect; got {self.viz!r}")
         if self.viz == "connect" and not self.display_ip:
             raise ValueError("viz=connect needs --display_ip (and --display_port)")
-        self.output_dir = Path(self.output_dir)
+        self.output_dir = Path(self.output_dir).resolve()  # state.json's paths work from any directory
 
     @property
     def total_episodes(self) -> int:

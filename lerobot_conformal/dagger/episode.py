@@ -106,6 +106,9 @@ def run_episode(run: EpisodeContext, index: int, round_index: int = 0) -> Episod
     seed = cfg.seed * 100_003 + index
     expert.strategy = cfg.shift.strategy(index)
     rng = np.random.default_rng([cfg.seed, index])  # the coin flips of this episode
+    # Diffusion samples from torch's global RNG: seeded per episode, an episode decides the same
+    # whatever ran before it in this process (a resumed run equals an uninterrupted one).
+    torch.manual_seed(int(np.random.default_rng([cfg.seed, index, 1]).integers(2**62)))
     obs, _ = world.reset(env, seed, cfg.shift.layout_offset_for(index))
     policy.reset()
     gate.replan()

@@ -103,20 +103,23 @@ class Run:
             live = self.save_policy(policy, preprocessor, postprocessor, self.out / "live" / stamp)
         gate_state = self.gate_dir / "state" / stamp
         gate.save(gate_state)
+        previous = (state.live, state.gate_state)
         state.live, state.gate_state = str(live), str(gate_state)
+        os.sync()  # the new policy and gate files on disk before state.json names them
         state.save(self.state_path)
-        for folder, keep in ((self.out / "live", live), (self.gate_dir / "state", gate_state)):
+        # Older stamps go; the previous pair stays one more commit (a fallback on disk).
+        keep = {str(live), str(gate_state), *(p for p in previous if p)}
+        for folder in (self.out / "live", self.gate_dir / "state"):
             for old in folder.glob("*") if folder.exists() else []:
-                if old != Path(keep) and not old.name.endswith(".tmp"):
+                if str(old) not in keep and not old.name.endswith(".tmp"):
                     shutil.rmtree(old, ignore_errors=True)
 
     def truncate_episodes(self, next_episode: int) -> None:
-        """episodes.jsonl keeps the episodes state.json counts (a killed run may have written
-        one more line before its commit)."""
-        kept = [e for e in self.episode_summaries() if e["episode"] < next_episode]
-        kept = list({e["episode"]: e for e in kept}.values())
+        """episodes.jsonl rewritten from the journal with exactly the episodes state.json counts
+        (a killed run may have written one more line, or half of one, before its commit)."""
+        kept = [self.journal.summary(k) for k in self.journal.indices() if k < next_episode]
         tmp = self.episodes_path.with_suffix(".tmp")
-        tmp.write_text("".join(json.dumps(e) + "\n" for e in kept))
+        tmp.write_text("".join(json.dumps(e) + "\n" for e in kept if e is not None))
         tmp.replace(self.episodes_path)
 
     def save_policy(self, policy, preprocessor, postprocessor, path: Path) -> Path:
@@ -185,6 +188,10 @@ def start_run(run: Run) -> tuple[RunState, tuple, Gate]:
             f"output_dir {out} exists and is not empty: pass --resume=true or another --output_dir"
         )
     check_threshold_source(cfg)
+    if run.deploy_target.resolved_root().exists():  # before anything is trained or written
+        raise FileExistsError(
+            f"dataset root {run.deploy_target.resolved_root()} already exists; choose another --dataset.root or remove it"
+        )
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(draccus.encode(cfg), indent=2, default=str))
     initial = prepare_initial_policy(cfg, out)
@@ -202,6 +209,11 @@ def start_run(run: Run) -> tuple[RunState, tuple, Gate]:
 def resume_run(run: Run) -> tuple[RunState, tuple, Gate]:
     cfg = run.cfg
     if not run.state_path.exists():
+        if run.out.exists() and any(run.out.iterdir()):
+            raise FileNotFoundError(
+                f"--resume=true but {run.state_path} does not exist: the run in {run.out} stopped before its first "
+                "episode was committed (while preparing its policy or gate). Remove that directory and start again"
+            )
         raise FileNotFoundError(f"--resume=true but {run.state_path} does not exist: nothing to resume")
     state = RunState.load(run.state_path)
     if state.config_world != cfg.world:
@@ -291,8 +303,8 @@ def _run_dagger(cfg: DaggerConfig, progress: bool) -> dict:
                     state.record_train_episode(index, r)
                     if held_out:
                         state.heldout.setdefault(str(r), []).append(index)
-                run.journal.write(k, result.frames)  # durable from here on, whatever kills us
                 summary = result.summary(r)
+                run.journal.write(k, result.frames, summary)  # durable from here on, whatever kills us
                 run.append_episode(summary)
                 gate.write_rule(episode.policy)
                 state.next_episode = k + 1
@@ -331,9 +343,10 @@ def _run_dagger(cfg: DaggerConfig, progress: bool) -> dict:
             episode.policy, episode.preprocessor, episode.postprocessor = policy, pre, post
             evaluate_autonomy(r + 1, policy, pre, post)
             train = open_dataset(world, train_target, cfg.images, image_shape, None, resume=True)
-    except KeyboardInterrupt:
+    except BaseException as error:  # Ctrl-C or a failure: the report says incomplete
         interrupted = True
-        logger.warning("interrupted: the episode in progress was dropped; resume with --resume=true")
+        if isinstance(error, KeyboardInterrupt):
+            logger.warning("interrupted: the episode in progress was dropped; resume with --resume=true")
         raise
     finally:
         deploy.finalize()
@@ -359,8 +372,7 @@ def open_run_datasets(run: Run, state: RunState, image_shape) -> tuple:
             f"the episode journal in {run.journal.directory} has {len(done)} of the {state.next_episode} finished "
             "episodes state.json counts: the run cannot be resumed faithfully; start a new --output_dir"
         )
-    summaries = {e["episode"]: e for e in run.episode_summaries()}
-    recorded = [k for k in done if cfg.record == "all" or summaries.get(k, {}).get("labels", 1) > 0]
+    recorded = [k for k in done if cfg.record == "all" or run.journal.summary(k)["labels"] > 0]
     deploy_root, train_root = run.deploy_target.resolved_root(), run.train_target.resolved_root()
     extra = deployment_features(world.action_dim)
     if cfg.resume and deploy_root.exists() and dataset_is_intact(deploy_root, len(recorded)):

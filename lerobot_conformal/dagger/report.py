@@ -124,7 +124,11 @@ def write_report(run, cfg, interrupted: bool = False) -> dict:
         "threshold": gate_threshold(run),
         "alpha": cfg.conformal.alpha,
         "p_h": cfg.gate.p_h,
-        "complete": not interrupted and len(episodes) == cfg.total_episodes,
+        # every episode, every round's fine-tune and the final evaluation done
+        "complete": not interrupted
+        and len(episodes) == cfg.total_episodes
+        and len(state.get("finetuned_rounds", [])) == cfg.rounds
+        and (cfg.eval_episodes == 0 or str(cfg.rounds) in autonomy),
         "rounds": rounds,
         "final_autonomous": autonomy.get(str(cfg.rounds)),
         "group_coverage": group_coverage(episodes),  # over the whole run

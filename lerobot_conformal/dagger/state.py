@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
@@ -29,7 +30,10 @@ class RunState:
 
     def save(self, path: Path) -> None:
         tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(asdict(self), indent=2))
+        with open(tmp, "w") as f:
+            f.write(json.dumps(asdict(self), indent=2))
+            f.flush()
+            os.fsync(f.fileno())  # the commit point of a run: on disk before it counts
         tmp.replace(path)
 
     @classmethod

@@ -16,7 +16,10 @@ USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError, RuntimeError, dra
 
 
 def root_cause(error: BaseException) -> BaseException:
-    while error.__cause__ is not None or (error.__context__ is not None and not error.__suppress_context__):
+    """The error under draccus's ParsingError wrappers (our own messages stay whole)."""
+    while (
+        isinstance(error, draccus.utils.ParsingError) and (error.__cause__ or error.__context__) is not None
+    ):
         error = error.__cause__ or error.__context__
     return error
 

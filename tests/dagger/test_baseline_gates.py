@@ -342,12 +342,12 @@ def test_a_gate_with_trained_models_resumes_as_if_never_stopped(name, tmp_path, 
     cfg = small_config(tmp_path / "run", gate=tiny_gate(name), eval_episodes=0)
     original = loop.run_episode
 
-    def crash_in_episode_three(run, index, round_index=0):
-        if index == 3:
+    def crash_in_episode_one(run, index, round_index=0):
+        if index == 1:  # before round 0 ends: the restored memory feeds both refits
             raise KeyboardInterrupt
         return original(run, index, round_index)
 
-    monkeypatch.setattr(loop, "run_episode", crash_in_episode_three)
+    monkeypatch.setattr(loop, "run_episode", crash_in_episode_one)
     with pytest.raises(KeyboardInterrupt):
         loop.run_dagger(cfg, progress=False)
     monkeypatch.setattr(loop, "run_episode", original)
@@ -364,6 +364,12 @@ def test_a_gate_with_trained_models_resumes_as_if_never_stopped(name, tmp_path, 
     # the restored gate (models, thresholds, memory) decides exactly as the uninterrupted one
     assert [e["sources"] for e in resumed] == [e["sources"] for e in uninterrupted]
     state, reference = gate_state(cfg.output_dir), gate_state(whole.output_dir)
-    for key in ("threshold", "beta_h", "beta_r", "eps_h", "eps_r", "tau_safe", "episode_ends"):
+    for key in ("threshold", "beta_h", "beta_r", "eps_h", "eps_r", "tau_safe", "episode_ends", "successes"):
         if key in reference:
             assert state[key] == pytest.approx(reference[key]), key
+    # and the models refit from the restored memory are the very same
+    for models in ("models_after_round_00", "models_after_round_01"):
+        for saved in sorted((whole.output_dir / "gate" / models).glob("*.pt")):
+            a = torch.load(saved, weights_only=True)["state_dict"]
+            b = torch.load(cfg.output_dir / "gate" / models / saved.name, weights_only=True)["state_dict"]
+            assert all(torch.equal(a[k], b[k]) for k in a), (models, saved.name)

@@ -111,14 +111,35 @@ def test_a_killed_run_resumes_with_nothing_lost_or_duplicated(fault, tmp_path, s
 
 
 def test_a_second_run_on_the_same_output_dir_is_refused_while_the_first_runs(tmp_path, small_config):
-    from lerobot_conformal.dagger.loop import OutputLock
+    from lerobot_conformal.dagger.loop import OutputLock, run_dagger
 
-    with OutputLock(tmp_path / "run"):
+    cfg = small_config(tmp_path / "run", rounds=1, episodes_per_round=1, eval_episodes=0)
+    with OutputLock(cfg.output_dir):  # as a first run holds it
         with pytest.raises(RuntimeError, match="another run"):
-            with OutputLock(tmp_path / "run"):
-                pass
-    with OutputLock(tmp_path / "run"):  # released: free again
+            run_dagger(cfg, progress=False)
+    assert not (cfg.output_dir / "state.json").exists()  # refused before anything was written
+    with OutputLock(cfg.output_dir):  # released: free again
         pass
+
+
+def test_cli_errors_are_one_line_with_the_cause_and_exit_2(capsys, monkeypatch):
+    from lerobot_conformal.scripts._cli import run_readably
+
+    def push_failed():
+        try:
+            raise ConnectionError("no network")
+        except ConnectionError as error:
+            raise RuntimeError(
+                "pushing x failed; the local dataset in y is complete and unchanged"
+            ) from error
+
+    monkeypatch.delenv("LEROBOT_CONFORMAL_DEBUG", raising=False)
+    with pytest.raises(SystemExit) as exit_info:
+        run_readably(push_failed)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: pushing x failed; the local dataset in y is complete and unchanged")
+    assert "Traceback" not in err
 
 
 def test_a_failed_push_loses_nothing_and_resume_retries_it(tmp_path, small_config, monkeypatch):
