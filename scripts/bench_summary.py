@@ -149,8 +149,8 @@ def summarize(records: list[dict], figures: Path | None) -> tuple[str, list[str]
             ]
         else:
             lines += [f"### {' / '.join(str(c) for c in context)}", ""]
-        lines += ["| gate | seeds | labels (all rounds) | robot queries, first shifted round | labels to recover (recovered/seeds) | final autonomous success | final error to current expert |",
-                  "| --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+        lines += ["| gate | seeds | labels (all rounds) | robot queries, first shifted round | labels to recover (recovered/seeds) | final autonomous success | final error to current expert | forward passes / step | ms / step |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
         table = {}
         for gate, gate_runs in sorted(by_gate.items()):
             s = shift_round(gate_runs[0])
@@ -163,10 +163,18 @@ def summarize(records: list[dict], figures: Path | None) -> tuple[str, list[str]
             error = [f["autonomous_action_error"] for f in final if f["autonomous_action_error"] is not None]
             table[gate] = {"total": total, "first": first, "recover": recover, "error": error}
             recovered = sum(ok for _, ok in recover)
+            deployed = [
+                r
+                for run in gate_runs
+                for r in run
+                if not r["final"] and r["forward_passes_per_step"] is not None
+            ]
+            cost = (f" {np.mean([r['forward_passes_per_step'] for r in deployed]):.2f} | {np.mean([r['ms_per_step'] for r in deployed]):.2f} |"
+                    if deployed else " - | - |")  # fmt: skip
             lines.append(
                 f"| {gate} | {len(gate_runs)} | {mean_ci(total)} | {mean_ci(first)} | "
                 f"{mean_ci([n for n, _ in recover]) if recover else '-'} ({recovered}/{len(recover)}) | "
-                f"{np.mean(success):.2f} | {np.mean(error):.3f} |" if success else f"| {gate} | {len(gate_runs)} | {mean_ci(total)} | - | - | - | - |"
+                f"{np.mean(success):.2f} | {np.mean(error):.3f} |" + cost if success else f"| {gate} | {len(gate_runs)} | {mean_ci(total)} | - | - | - | - |" + cost
             )  # fmt: skip
         lines.append("")
         goals += check_goals(context, table)
@@ -190,7 +198,11 @@ def check_goals(context: tuple, table: dict) -> list[str]:
             return float(np.median(values)) if values else float("nan")
 
         learners = [g for g in present if table[g]["recover"]]
-        if learners and conformal["recover"]:
+        if learners and conformal["recover"] and np.isinf(min(recover(g) for g in learners)):
+            out.append(f"sudden shift: conformal needs {recover('conformal'):.0f} labels to recover (median); no baseline "
+                       f"recovered within the run in most seeds ({', '.join(learners)}): the ratio is not defined; "
+                       "holds only in that weak sense")  # fmt: skip
+        elif learners and conformal["recover"]:
             best = min(learners, key=recover)
             ratio = recover("conformal") / recover(best) if recover(best) > 0 else float("inf")
             out.append(f"sudden shift: conformal needs {recover('conformal'):.0f} labels to recover (median), the best baseline "

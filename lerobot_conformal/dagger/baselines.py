@@ -247,8 +247,10 @@ class Ensemble:
                         )  # fmt: skip
                     copy_checkpoint(checkpoint, final)
                     shutil.rmtree(home / f"train_member_{k}", ignore_errors=True)
-                dirs.append(str(final))
-        self.dirs = dirs
+                dirs.append(final)
+        if home != setup.directory / "members_initial":  # a shared cache: the run keeps its own copies
+            dirs = [copy_checkpoint(d, setup.directory / "members_initial" / d.name) for d in dirs]
+        self.dirs = [str(d) for d in dirs]
         self.load_members()
 
     def finetune(self, setup: GateSetup) -> None:
