@@ -180,6 +180,29 @@ class OutputLock:
         self.handle.close()
 
 
+# What a resumed run must share with the run it continues (--rounds may grow, --viz, --resume
+# and the dataset's push settings may change).
+RESUME_FIXED = ("world", "images", "shift", "policy", "conformal", "gate", "episodes_per_round", "finetune_steps",
+                "batch_size", "finetune_recency", "recalibration_every", "recalibration_min_pairs", "eval_episodes",
+                "record", "seed")  # fmt: skip
+
+
+def check_same_run(run: Run) -> None:
+    """Refuse a resume whose flags would change what the run already did."""
+    saved_path = run.out / "config.json"
+    if not saved_path.exists():
+        return
+    saved = json.loads(saved_path.read_text())
+    now = json.loads(json.dumps(draccus.encode(run.cfg), default=str))
+    changed = [key for key in RESUME_FIXED if saved.get(key) != now.get(key)]
+    if changed:
+        detail = "; ".join(f"{k}: {saved.get(k)} -> {now.get(k)}" for k in changed)
+        raise ValueError(
+            f"--resume=true with other settings than the run in {run.out} ({detail}); resume with the same flags "
+            "(see its config.json) or start a new --output_dir"
+        )
+
+
 def start_run(run: Run) -> tuple[RunState, tuple, Gate]:
     """A new run: the initial policy, its gate prepared, state.json written."""
     cfg, out = run.cfg, run.out
@@ -222,6 +245,7 @@ def resume_run(run: Run) -> tuple[RunState, tuple, Gate]:
         raise ValueError(
             f"the run in {run.out} uses gate {state.gate!r}, not {cfg.gate.type!r}: pass --gate.type={state.gate}"
         )
+    check_same_run(run)
     gate = make_gate(cfg.gate)
     gate.load(Path(state.gate_state))
     run.truncate_episodes(state.next_episode)

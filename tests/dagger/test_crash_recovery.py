@@ -165,3 +165,13 @@ def test_a_failed_push_loses_nothing_and_resume_retries_it(tmp_path, small_confi
     resumed = small_config(tmp_path / "run", dataset=cfg.dataset, resume=True, **short)
     assert run_dagger(resumed, progress=False)["complete"]
     assert pushed == [2]  # the retry pushed the same, complete dataset
+
+
+def test_a_resume_with_other_settings_is_refused(tmp_path, small_config):
+    from lerobot_conformal.dagger.loop import run_dagger
+
+    short = dict(rounds=1, episodes_per_round=1, eval_episodes=0)
+    run_dagger(small_config(tmp_path / "run", **short), progress=False)
+    with pytest.raises(ValueError, match=r"other settings.*seed: 3 -> 4"):
+        run_dagger(small_config(tmp_path / "run", resume=True, seed=4, **short), progress=False)
+    assert run_dagger(small_config(tmp_path / "run", resume=True, **short), progress=False)["complete"]
