@@ -296,9 +296,16 @@ class Ensemble:
         )
         return frames, np.concatenate([frames["predictions"][None], members])
 
-    def begin_step(self, ctx: StepContext) -> None:
+    def begin_step(self, ctx: StepContext) -> int:
+        """Every member's action for the step; returns the forward passes that took."""
         prediction = np.asarray(ctx.prediction, dtype=np.float64)[None]
         self.step_actions = np.concatenate([prediction, self.members.act(ctx.observation)])
+        passes, self.members.forward_passes = self.members.forward_passes, 0
+        return passes
+
+    def reset(self) -> None:
+        if self.members is not None:
+            self.members.reset()
 
     def doubt(self) -> float:
         return float(self.step_actions.var(axis=0).mean())
@@ -431,13 +438,10 @@ class EnsembleGate(SafeGate):
         return {"classifier": self.safety.head} if self.config.safety else {}
 
     def begin_step(self, ctx: StepContext) -> None:
-        self.ensemble.begin_step(ctx)
-        self.extra_forward_passes += self.ensemble.members.forward_passes
-        self.ensemble.members.forward_passes = 0
+        self.extra_forward_passes += self.ensemble.begin_step(ctx)
 
     def replan(self) -> None:
-        if self.ensemble.members is not None:
-            self.ensemble.members.reset()
+        self.ensemble.reset()
 
     def score(self, ctx: StepContext) -> float:
         doubt = self.ensemble.doubt() / max(self.chi, 1e-12)
@@ -539,13 +543,10 @@ class ThriftyGate(ModelGate):
         return float(min(q.predict(x)[0] for q in self.q_nets))
 
     def begin_step(self, ctx: StepContext) -> None:
-        self.ensemble.begin_step(ctx)
-        self.extra_forward_passes += self.ensemble.members.forward_passes
-        self.ensemble.members.forward_passes = 0
+        self.extra_forward_passes += self.ensemble.begin_step(ctx)
 
     def replan(self) -> None:
-        if self.ensemble.members is not None:
-            self.ensemble.members.reset()
+        self.ensemble.reset()
 
     def query_probability(self, ctx: StepContext) -> float:
         nu, q = self.ensemble.doubt(), self.q_value(ctx.features, ctx.prediction)

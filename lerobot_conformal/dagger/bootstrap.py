@@ -6,12 +6,10 @@ determines them, so runs that differ only in the gate or the IQT settings share 
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import hashlib
 import json
 import logging
 import shutil
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -19,6 +17,7 @@ from typing import Any
 import draccus
 
 from lerobot_conformal.dagger.config import DaggerConfig
+from lerobot_conformal.dagger.gate_models import directory_lock
 from lerobot_conformal.demos import DemosConfig, record_demos
 from lerobot_conformal.policies.conformal.wrapping import (
     CalibrationSource,
@@ -124,18 +123,9 @@ def _cached_or_new_base(cfg: DaggerConfig, source, base_config, cache: Path | No
     return checkpoint
 
 
-@contextlib.contextmanager
-def _cache_lock(cache: Path | None) -> Iterator[None]:
+def _cache_lock(cache: Path | None):
     """Runs sharing a cache entry (a benchmark's workers) build it once: the second waits."""
-    if cache is None:
-        yield
-        return
-    with open(cache / ".lock", "w") as handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
+    return contextlib.nullcontext() if cache is None else directory_lock(cache)
 
 
 def check_threshold_source(cfg: DaggerConfig) -> None:
