@@ -198,7 +198,10 @@ def check_goals(context: tuple, table: dict) -> list[str]:
             return float(np.median(values)) if values else float("nan")
 
         learners = [g for g in present if table[g]["recover"]]
-        if learners and conformal["recover"] and np.isinf(min(recover(g) for g in learners)):
+        if learners and conformal["recover"] and np.isinf(recover("conformal")):
+            out.append("sudden shift: in the median seed conformal did not recover within the run (error back within "
+                       f"{RECOVERY_FACTOR}x its pre-shift level): goal not met")  # fmt: skip
+        elif learners and conformal["recover"] and np.isinf(min(recover(g) for g in learners)):
             out.append(f"sudden shift: conformal needs {recover('conformal'):.0f} labels to recover (median); no baseline "
                        f"recovered within the run in most seeds ({', '.join(learners)}): the ratio is not defined; "
                        "holds only in that weak sense")  # fmt: skip
