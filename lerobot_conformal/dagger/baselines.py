@@ -215,7 +215,6 @@ class Ensemble:
         self.dirs: list[str] = []
         self.members: EnsembleMembers | None = None
         self.device = "cpu"
-        self.refit_round = -1  # the last round whose fine-tune the members hold
         self.step_actions: np.ndarray | None = None  # (K, D) this step
 
     def load_members(self) -> None:
@@ -279,7 +278,7 @@ class Ensemble:
                 )  # fmt: skip
             dirs.append(str(copy_checkpoint(checkpoint, out / f"member_{k}")))
             shutil.rmtree(out / f"train_member_{k}", ignore_errors=True)
-        self.dirs, self.refit_round = dirs, setup.round_index
+        self.dirs = dirs
         self.load_members()
 
     def actions_on(self, setup: GateSetup, observations: dict) -> np.ndarray:
@@ -311,10 +310,10 @@ class Ensemble:
         return float(self.step_actions.var(axis=0).mean())
 
     def state(self) -> dict[str, Any]:
-        return {"member_dirs": self.dirs, "device": self.device, "refit_round": self.refit_round}
+        return {"member_dirs": self.dirs, "device": self.device}
 
     def load(self, state: dict[str, Any]) -> None:
-        self.dirs, self.device, self.refit_round = state["member_dirs"], state["device"], state["refit_round"]
+        self.dirs, self.device = state["member_dirs"], state["device"]
         self.load_members()
 
 

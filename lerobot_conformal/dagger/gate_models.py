@@ -205,8 +205,8 @@ def base_predictions(
     return np.concatenate(rows)
 
 
-def dataset_frames(policy, preprocessor, repo_id: str, root: str | Path, episodes: list[int], batch_size: int = 64,
-                   predict: bool = True) -> dict[str, np.ndarray]:  # fmt: skip
+def dataset_frames(policy, preprocessor, repo_id: str, root: str | Path, episodes: list[int],
+                   batch_size: int = 64) -> dict[str, np.ndarray]:  # fmt: skip
     """Every frame of `episodes`: features (N, F), the expert's action (N, D), the policy's
     first predicted action (N, D; a ConformalPolicy's base, real units) and the episode
     index (N,)."""
@@ -218,19 +218,15 @@ def dataset_frames(policy, preprocessor, repo_id: str, root: str | Path, episode
         features.append(state_features(batch))
         actions.append(target[:, 0])
         episode.append(index)
-        if predict:
-            with torch.no_grad():
-                policy.base.reset()
-                chunk = policy.base.predict_action_chunk(batch)
-            predictions.append(policy.to_real_units(chunk)[:, 0])
+        with torch.no_grad():
+            policy.base.reset()
+            chunk = policy.base.predict_action_chunk(batch)
+        predictions.append(policy.to_real_units(chunk)[:, 0])
     policy.base.reset()
-    out = {
+    return {
         "features": np.concatenate(features), "actions": np.concatenate(actions).astype(np.float64),
-        "episode": np.concatenate(episode),
+        "episode": np.concatenate(episode), "predictions": np.concatenate(predictions),
     }  # fmt: skip
-    if predict:
-        out["predictions"] = np.concatenate(predictions)
-    return out
 
 
 class EnsembleMembers:

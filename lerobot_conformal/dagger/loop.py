@@ -191,7 +191,7 @@ def check_same_run(run: Run) -> None:
     """Refuse a resume whose flags would change what the run already did."""
     saved_path = run.out / "config.json"
     if not saved_path.exists():
-        return
+        raise ValueError(f"{saved_path} is missing: cannot tell whether --resume=true continues the same run")
     saved = json.loads(saved_path.read_text())
     now = json.loads(json.dumps(draccus.encode(run.cfg), default=str))
     changed = [key for key in RESUME_FIXED if saved.get(key) != now.get(key)]
@@ -239,13 +239,7 @@ def resume_run(run: Run) -> tuple[RunState, tuple, Gate]:
             )
         raise FileNotFoundError(f"--resume=true but {run.state_path} does not exist: nothing to resume")
     state = RunState.load(run.state_path)
-    if state.config_world != cfg.world:
-        raise ValueError(f"the run in {run.out} is for world {state.config_world!r}, not {cfg.world!r}")
-    if state.gate != cfg.gate.type:
-        raise ValueError(
-            f"the run in {run.out} uses gate {state.gate!r}, not {cfg.gate.type!r}: pass --gate.type={state.gate}"
-        )
-    check_same_run(run)
+    check_same_run(run)  # world, gate and every setting that shaped the run so far
     gate = make_gate(cfg.gate)
     gate.load(Path(state.gate_state))
     run.truncate_episodes(state.next_episode)
@@ -396,7 +390,10 @@ def open_run_datasets(run: Run, state: RunState, image_shape) -> tuple:
             f"the episode journal in {run.journal.directory} has {len(done)} of the {state.next_episode} finished "
             "episodes state.json counts: the run cannot be resumed faithfully; start a new --output_dir"
         )
-    recorded = [k for k in done if cfg.record == "all" or run.journal.summary(k)["labels"] > 0]
+    # episodes.jsonl was just rewritten from the journal (resume_run): its labels say which
+    # episodes left frames in an --record=intervened dataset.
+    labels = {e["episode"]: e["labels"] for e in run.episode_summaries()}
+    recorded = [k for k in done if cfg.record == "all" or labels[k] > 0]
     deploy_root, train_root = run.deploy_target.resolved_root(), run.train_target.resolved_root()
     extra = deployment_features(world.action_dim)
     if cfg.resume and deploy_root.exists() and dataset_is_intact(deploy_root, len(recorded)):
